@@ -39,6 +39,7 @@ from pydantic import (
 from pydantic_core import PydanticCustomError
 
 from model.config import RunConfig
+from model.data.cache import data_format_versions
 from model.errors import InputError
 
 # Sections of the grid file handed to RunConfig as they are.
@@ -697,11 +698,19 @@ def canonical_json(canonical: Mapping[str, Any]) -> str:
     return json.dumps(canonical, sort_keys=True, separators=(",", ":"), ensure_ascii=False, allow_nan=False)
 
 
+def run_id_material(canonical: Mapping[str, Any]) -> str:
+    """What a run id hashes: the canonical JSON, a newline, and the JSON of the data format
+    versions (model.data.cache.data_format_versions) of the run's data source."""
+    formats = data_format_versions(canonical["data"]["source"])
+    return canonical_json(canonical) + "\n" + json.dumps(formats, sort_keys=True, separators=(",", ":"))
+
+
 def run_id_for(canonical: Mapping[str, Any]) -> str:
-    """RUN_ID_CHARS hex chars of sha256 of the canonical JSON. Pass canonical_config(...)'s
-    output: a change to RunConfig's fields or defaults changes every id, so results of an
-    older code version are never mistaken for the current one."""
-    return hashlib.sha256(canonical_json(canonical).encode("utf-8")).hexdigest()[:RUN_ID_CHARS]
+    """RUN_ID_CHARS hex chars of sha256 of run_id_material. Pass canonical_config(...)'s
+    output: a change to RunConfig's fields or defaults, or to the format of the synthetic
+    world or the cache, changes every id, so results of an older code version are never
+    mistaken for the current one."""
+    return hashlib.sha256(run_id_material(canonical).encode("utf-8")).hexdigest()[:RUN_ID_CHARS]
 
 
 # --------------------------------------------------------------------------------------------

@@ -185,14 +185,32 @@ def test_different_settings_different_ids(a: dict, b: dict) -> None:
     assert run_id_for(canonical_config(a)) != run_id_for(canonical_config(b))
 
 
-def test_run_id_is_16_hex_chars_of_the_canonical_json() -> None:
+def test_run_id_is_16_hex_chars_of_the_canonical_json_and_data_formats() -> None:
     import hashlib
+
+    from model.data.cache import CACHE_FORMAT_VERSION
+    from model.data.synthetic.config import FORMAT_VERSION
 
     c = canonical_config({})
     rid = run_id_for(c)
     assert re.fullmatch(r"[0-9a-f]{16}", rid)
     text = json.dumps(c, sort_keys=True, separators=(",", ":"), ensure_ascii=False)
-    assert rid == hashlib.sha256(text.encode()).hexdigest()[:16]
+    formats = json.dumps({"cache": CACHE_FORMAT_VERSION, "synthetic_world": FORMAT_VERSION},
+                         sort_keys=True, separators=(",", ":"))
+    assert rid == hashlib.sha256((text + "\n" + formats).encode()).hexdigest()[:16]
+
+
+def test_a_new_data_format_gives_new_run_ids(monkeypatch: pytest.MonkeyPatch) -> None:
+    import model.data.cache as cache
+
+    synthetic = canonical_config({"target": "scene_graph", "lambda_sg": 0.1})
+    real = canonical_config({"data": {"source": "nuscenes", "dataroot": "/data/nuscenes"}})
+    before = run_id_for(synthetic), run_id_for(real)
+    monkeypatch.setattr(cache, "SYNTHETIC_FORMAT_VERSION", cache.SYNTHETIC_FORMAT_VERSION + 1)
+    assert run_id_for(synthetic) != before[0]  # a world from the older generator is not reused
+    assert run_id_for(real) == before[1]  # real data does not depend on the generator
+    monkeypatch.setattr(cache, "CACHE_FORMAT_VERSION", cache.CACHE_FORMAT_VERSION + 1)
+    assert run_id_for(real) != before[1]
 
 
 def test_canonical_config_rejects_invalid_settings() -> None:

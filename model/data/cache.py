@@ -47,6 +47,7 @@ from PIL import Image, UnidentifiedImageError
 
 from model.config import DataConfig
 from model.data.records import CAMERAS, FUTURE_STEPS, Box, Frame
+from model.data.synthetic.config import FORMAT_VERSION as SYNTHETIC_FORMAT_VERSION
 from model.errors import DataError, InputError
 
 CACHE_FORMAT_VERSION = 1
@@ -58,15 +59,25 @@ _SMALL_ARRAYS = ("ego_future", "ego_future_mask", "ego_future_valid", "command",
 _CHUNK_BYTES = 16 * 2**20
 
 
+def data_format_versions(source: str) -> dict[str, int]:
+    """The format versions of the code that turns a data source into training frames.
+
+    They decide what a run trains on beside its configuration, so run ids include them: a
+    result computed on a world or cache of an older format is never taken for a current one.
+    """
+    versions = {"cache": CACHE_FORMAT_VERSION}
+    if source == "synthetic":
+        versions["synthetic_world"] = SYNTHETIC_FORMAT_VERSION
+    return versions
+
+
 # -- data roots ----------------------------------------------------------------------------
 
 
 def synthetic_root_name(data: DataConfig) -> str:
     # The generator's format version is part of the name: a world written by an older
     # generator is never silently reused by a newer one.
-    from model.data.synthetic.generation import FORMAT_VERSION
-
-    return (f"synthetic-g{FORMAT_VERSION}-s{data.synthetic_seed}-n{data.synthetic_scenes}"
+    return (f"synthetic-g{SYNTHETIC_FORMAT_VERSION}-s{data.synthetic_seed}-n{data.synthetic_scenes}"
             f"-{data.synthetic_image_width}x{data.synthetic_image_height}")
 
 
@@ -127,9 +138,7 @@ def cache_key_fields(data: DataConfig, dataroot: Path, version: str) -> dict[str
                               "image_width": data.image_width, "image_height": data.image_height,
                               "target_horizon": data.target_horizon}
     if data.source == "synthetic":
-        from model.data.synthetic.generation import FORMAT_VERSION
-
-        fields.update(synthetic_format_version=FORMAT_VERSION,
+        fields.update(synthetic_format_version=SYNTHETIC_FORMAT_VERSION,
                       synthetic_scenes=data.synthetic_scenes, synthetic_seed=data.synthetic_seed,
                       synthetic_image_width=data.synthetic_image_width,
                       synthetic_image_height=data.synthetic_image_height, version=version)

@@ -8,10 +8,27 @@ six nuScenes-like cameras. `generate` writes it in the nuScenes v1.0 format, whi
 official devkit opens; `simulate_scene` gives the generator's ground truth of one scene.
 """
 
-from model.data.synthetic.config import SynthConfig
-from model.data.synthetic.generation import GenerationSummary, generate, is_complete
-from model.data.synthetic.nuscenes_writer import SYNTHETIC_VERSION
-from model.data.synthetic.simulation import SceneState, Track, simulate_scene
+import importlib
+from typing import Any
 
-__all__ = ["SYNTHETIC_VERSION", "GenerationSummary", "SceneState", "SynthConfig", "Track", "generate",
-           "is_complete", "simulate_scene"]
+# Resolved on first use: importing the package (for FORMAT_VERSION, or one submodule) must not
+# load the renderer and the simulator.
+_EXPORTS = {
+    "FORMAT_VERSION": "model.data.synthetic.config",
+    "SynthConfig": "model.data.synthetic.config",
+    "GenerationSummary": "model.data.synthetic.generation",
+    "generate": "model.data.synthetic.generation",
+    "is_complete": "model.data.synthetic.generation",
+    "SYNTHETIC_VERSION": "model.data.synthetic.nuscenes_writer",
+    "SceneState": "model.data.synthetic.simulation",
+    "Track": "model.data.synthetic.simulation",
+    "simulate_scene": "model.data.synthetic.simulation",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _EXPORTS:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    return getattr(importlib.import_module(_EXPORTS[name]), name)

@@ -9,6 +9,10 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
+# The version of what the generator writes for a given SynthConfig and seed. Bump it with any
+# change to the generated world: roots, caches and run ids all carry it.
+FORMAT_VERSION = 1
+
 
 @dataclass(frozen=True)
 class SynthConfig:

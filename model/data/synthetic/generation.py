@@ -25,14 +25,13 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
 from model.data.records import CAMERAS, COMMANDS, FUTURE_STEPS, command_from_future
-from model.data.synthetic.config import SynthConfig
+from model.data.synthetic.config import FORMAT_VERSION, SynthConfig
 from model.data.synthetic.nuscenes_writer import SYNTHETIC_VERSION, TABLES, scene_tables, static_tables, token
 from model.data.synthetic.render import SceneRenderer
 from model.data.synthetic.simulation import SceneState, simulate_scene
 from model.data.synthetic.world import drivable_mask_png, rasterize
 from model.errors import InputError
 
-FORMAT_VERSION = 1
 COMPLETE_MARKER = "_complete.json"
 VAL_FRACTION = 0.2
 
