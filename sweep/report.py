@@ -13,10 +13,8 @@ out_dir/<sweep>/.
 from __future__ import annotations
 
 import dataclasses
-import os
 import re
-import tempfile
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -26,6 +24,7 @@ from rich.measure import Measurement
 from rich.table import Table
 from rich.text import Text
 
+from model.atomic_file import atomic_open, write_atomic
 from model.errors import InputError
 from sweep.report_figures import lambda_figure, lambda_series
 from sweep.report_latex import document_tex, table_tex
@@ -71,28 +70,6 @@ def sweep_folder(out_dir: Path, sweep: str) -> Path:
     if real_root != real.parent and real_root not in real.parents:
         raise InputError(f"the report folder {folder} resolves to {real}, outside {real_root}")
     return folder
-
-
-def _atomic_write(path: Path, data: str | bytes) -> Path:
-    payload = data.encode("utf-8") if isinstance(data, str) else data
-    return _atomic(path, lambda tmp: tmp.write_bytes(payload))
-
-
-def _atomic(path: Path, write: Callable[[Path], Any]) -> Path:
-    """Run `write(tmp)` on a temporary file beside `path`, then rename it over `path`."""
-    fd, name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    tmp = Path(name)
-    try:
-        write(tmp)
-        with open(tmp, "rb") as fh:
-            os.fsync(fh.fileno())
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    return path
 
 
 def _file_names(tables: Sequence[TableResult]) -> dict[str, str]:
@@ -149,16 +126,16 @@ def write_report(db: Any, sweep: str, out_dir: Path, *, formats: Iterable[str] =
     if "latex" in wanted:
         inputs = []
         for t in tables:
-            written.append(_atomic_write(folder / f"{stems[t.name]}.tex", table_tex(t)))
+            written.append(write_atomic(folder / f"{stems[t.name]}.tex", table_tex(t)))
             inputs.append(f"{stems[t.name]}.tex")
-        written.append(_atomic_write(folder / LATEX_DOCUMENT, document_tex(sweep, description, inputs, header_notes)))
+        written.append(write_atomic(folder / LATEX_DOCUMENT, document_tex(sweep, description, inputs, header_notes)))
     if "markdown" in wanted:
         parts = [table_md(t, figure=figure_files.get(t.name)) for t in tables]
-        written.append(_atomic_write(folder / MARKDOWN_DOCUMENT, document_md(sweep, description, parts, header_notes)))
+        written.append(write_atomic(folder / MARKDOWN_DOCUMENT, document_md(sweep, description, parts, header_notes)))
     if "csv" in wanted:
         long = pd.DataFrame.from_records([rec for t in tables for rec in t.long().to_dict("records")])
-        written.append(_atomic_write(folder / CSV_TABLES, long.to_csv(index=False)))
-        written.append(_atomic_write(folder / CSV_VALUES, _values_frame(tables).to_csv(index=False)))
+        written.append(write_atomic(folder / CSV_TABLES, long.to_csv(index=False)))
+        written.append(write_atomic(folder / CSV_VALUES, _values_frame(tables).to_csv(index=False)))
     written += write_search_report(db, sweep, out_dir, formats=wanted, figures=figures, console=console, quiet=quiet)
 
     if not quiet and tables:
@@ -170,7 +147,8 @@ def _figure(t: TableResult, path: Path) -> bool:
     """The table's lambda figure at `path`; False (nothing written) when it has no series."""
     if not lambda_series(t):
         return False
-    _atomic(path, lambda tmp: lambda_figure(t, tmp))
+    with atomic_open(path, "wb") as f:
+        lambda_figure(t, f)
     return True
 
 

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -97,9 +97,9 @@ def _baseline_stats(t: TableResult, metrics: list[str]) -> dict[str, tuple[float
     return out
 
 
-def lambda_figure(t: TableResult, path: Path) -> bool:
-    """Write the table's figure as PNG to `path` (the caller makes it atomic). False: the
-    table has no series of two or more points, nothing is written."""
+def lambda_figure(t: TableResult, out: Any) -> bool:
+    """Write the table's figure as PNG to `out`, a path or a binary file (the caller makes it
+    atomic). False: the table has no series of two or more points, nothing is written."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -130,5 +130,5 @@ def lambda_figure(t: TableResult, path: Path) -> bool:
     fig.legend(handles, labels, loc="outside lower center", ncols=min(3, len(series)), fontsize="small",
                frameon=False)
     fig.suptitle(f"{t.title or t.name}: mean ± std over seeds (sweep {t.sweep})", fontsize="medium")
-    fig.savefig(path, format="png")
+    fig.savefig(out, format="png")
     return True

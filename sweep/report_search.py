@@ -14,15 +14,13 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import tempfile
-from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import pandas as pd
 
+from model.atomic_file import atomic_open, write_atomic
 from model.errors import InputError
 
 BEST_ROWS = 10  # rows of the best-trials table (one objective)
@@ -148,55 +146,39 @@ def search_latex(s: SearchSummary) -> str:
         r"\caption{" + latex_escape(_title(s) + ". " + _counts(s)) + "}", r"\end{table}", ""])
 
 
-def search_figure(s: SearchSummary, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+def search_figure(s: SearchSummary, out: Any) -> None:
+    """Write the search's figure as PNG to `out` (a path or a binary file): the Pareto front
+    for two objectives, the best value so far for one."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
 
     done = s.trials[s.trials["state"] == "complete"]
-    fig, ax = plt.subplots(figsize=(5.5, 4.0), dpi=120)
-    try:
-        if s.multi:
-            x, y = s.metrics
-            for source, marker in (("search", "o"), ("grid", "s")):
-                d = done[done["source"] == source]
-                ax.scatter(d[x], d[y], marker=marker, alpha=0.6, label=f"{source} trials")
-            front = s.best.sort_values(x)
-            ax.plot(front[x], front[y], "-", color="crimson", drawstyle="steps-post", label="Pareto front")
-            ax.scatter(front[x], front[y], color="crimson", zorder=3)
-            ax.set_xlabel(_LABELS.get(x, x))
-            ax.set_ylabel(_LABELS.get(y, y))
-        else:
-            (m,) = s.metrics
-            d = done.sort_values("number")
-            for source, marker in (("search", "o"), ("grid", "s")):
-                part = d[d["source"] == source]
-                ax.scatter(part["number"], part[m], marker=marker, alpha=0.6, label=f"{source} trials")
-            ax.plot(d["number"], d[m].cummin(), "-", color="crimson", drawstyle="steps-post", label="best so far")
-            ax.set_xlabel("trial")
-            ax.set_ylabel(_LABELS.get(m, m))
-        ax.set_title(s.study, fontsize=9)
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
-        fig.tight_layout()
-        fig.savefig(path, format="png")
-    finally:
-        plt.close(fig)
-
-
-def _atomic(path: Path, write: Callable[[Path], Any]) -> Path:
-    fd, name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    tmp = Path(name)
-    try:
-        write(tmp)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    return path
+    fig = Figure(figsize=(5.5, 4.0), dpi=120, layout="tight")
+    FigureCanvasAgg(fig)
+    ax = fig.subplots()
+    if s.multi:
+        x, y = s.metrics
+        for source, marker in (("search", "o"), ("grid", "s")):
+            d = done[done["source"] == source]
+            ax.scatter(d[x], d[y], marker=marker, alpha=0.6, label=f"{source} trials")
+        front = s.best.sort_values(x)
+        ax.plot(front[x], front[y], "-", color="crimson", drawstyle="steps-post", label="Pareto front")
+        ax.scatter(front[x], front[y], color="crimson", zorder=3)
+        ax.set_xlabel(_LABELS.get(x, x))
+        ax.set_ylabel(_LABELS.get(y, y))
+    else:
+        (m,) = s.metrics
+        d = done.sort_values("number")
+        for source, marker in (("search", "o"), ("grid", "s")):
+            part = d[d["source"] == source]
+            ax.scatter(part["number"], part[m], marker=marker, alpha=0.6, label=f"{source} trials")
+        ax.plot(d["number"], d[m].cummin(), "-", color="crimson", drawstyle="steps-post", label="best so far")
+        ax.set_xlabel("trial")
+        ax.set_ylabel(_LABELS.get(m, m))
+    ax.set_title(s.study, fontsize=9)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.savefig(out, format="png")
 
 
 def write_search_report(db: Any, sweep: str, out_dir: Path, *, formats=("latex", "markdown", "csv"),
@@ -214,17 +196,19 @@ def write_search_report(db: Any, sweep: str, out_dir: Path, *, formats=("latex",
     figure = None
     if figures and len(summary.trials[summary.trials["state"] == "complete"]):
         fig_path = folder / ("search_pareto.png" if summary.multi else "search_history.png")
-        written.append(_atomic(fig_path, lambda tmp: search_figure(summary, tmp)))
+        with atomic_open(fig_path, "wb") as f:
+            search_figure(summary, f)
+        written.append(fig_path)
         figure = fig_path.name
     if "markdown" in formats:
         md = search_markdown(summary, figure)
-        written.append(_atomic(folder / "search.md", lambda tmp: tmp.write_text(md, encoding="utf-8")))
+        written.append(write_atomic(folder / "search.md", md))
     if "latex" in formats:
         tex = search_latex(summary)
-        written.append(_atomic(folder / "search.tex", lambda tmp: tmp.write_text(tex, encoding="utf-8")))
+        written.append(write_atomic(folder / "search.tex", tex))
     if "csv" in formats:
         csv = summary.trials.to_csv(index=False)
-        written.append(_atomic(folder / "search.csv", lambda tmp: tmp.write_text(csv, encoding="utf-8")))
+        written.append(write_atomic(folder / "search.csv", csv))
     if not quiet and console is not None:
         from rich.table import Table
 

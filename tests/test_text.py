@@ -418,17 +418,17 @@ def test_crash_before_manifest_leaves_no_shard(tmp_path, monkeypatch):
     from model.text import embedding_store
 
     enc = FakeEncoder()
-    real_write = embedding_store._write_atomic
+    real_write = embedding_store.write_atomic
 
     def crash_on_manifest(path: Path, data: bytes) -> None:
         if path.name.startswith("shard-") and path.suffix == ".json":
             raise KeyboardInterrupt("killed")
         real_write(path, data)
 
-    monkeypatch.setattr(embedding_store, "_write_atomic", crash_on_manifest)
+    monkeypatch.setattr(embedding_store, "write_atomic", crash_on_manifest)
     with pytest.raises(KeyboardInterrupt):
         embed_texts_cached(enc, TEXTS, tmp_path, progress=False)
-    monkeypatch.setattr(embedding_store, "_write_atomic", real_write)
+    monkeypatch.setattr(embedding_store, "write_atomic", real_write)
     root = tmp_path / enc.key
     assert len(_shards(root)) == 1 and not list(root.glob("shard-*.json"))  # an orphan
     (root / ".shard-x.npy.123.tmp").write_bytes(b"half")  # a temporary of a killed writer

@@ -26,9 +26,7 @@ import hashlib
 import io
 import json
 import logging
-import os
 import re
-import tempfile
 import uuid
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -38,6 +36,7 @@ from typing import Any
 import numpy as np
 from filelock import FileLock
 
+from model.atomic_file import write_atomic
 from model.errors import InputError
 from model.text.encoder import TextEncoder
 
@@ -144,7 +143,7 @@ class _Store:
                 if p.suffix == ".npy":
                     self.n_discarded += _rows_in_npy(p)
                 p.unlink(missing_ok=True)
-        _write_atomic(path, json.dumps(header, sort_keys=True).encode())
+        write_atomic(path, json.dumps(header, sort_keys=True).encode())
 
     def _sweep_leftovers(self) -> None:
         # Under the lock no one else is writing, so temporaries are from a crashed writer and
@@ -215,7 +214,7 @@ class _Store:
         buf = io.BytesIO()
         np.save(buf, vectors, allow_pickle=False)
         data = buf.getvalue()
-        _write_atomic(self.root / f"{stem}.npy", data)
+        write_atomic(self.root / f"{stem}.npy", data)
         manifest: dict[str, Any] = {
             "format": STORE_FORMAT,
             "rows": len(hashes),
@@ -225,7 +224,7 @@ class _Store:
             "npy_sha256": hashlib.sha256(data).hexdigest(),
         }
         # The manifest is the commit: until it is renamed into place the shard does not exist.
-        _write_atomic(self.root / f"{stem}.json", json.dumps(manifest).encode())
+        write_atomic(self.root / f"{stem}.json", json.dumps(manifest).encode())
         self._next_seq += 1
         for h, t, v in zip(hashes, truncated, vectors):
             self.rows.setdefault(h, (v, bool(t)))
@@ -240,21 +239,3 @@ def _rows_in_npy(path: Path) -> int:
         return int(np.load(path, mmap_mode="r", allow_pickle=False).shape[0])
     except (OSError, ValueError, IndexError):
         return 0
-
-
-def _write_atomic(path: Path, data: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    dir_fd = os.open(path.parent, os.O_RDONLY)
-    try:
-        os.fsync(dir_fd)
-    finally:
-        os.close(dir_fd)
