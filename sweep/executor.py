@@ -655,6 +655,12 @@ class SweepScheduler:
 
     One instance per `sweep run`. `run()` returns when every run of the sweep is finished
     (completed, failed, diverged, pruned) or the user interrupted it.
+
+    `refill`, when given, is asked for more runs whenever a worker exits and while a slot is
+    idle with nothing queued; the runs it returns (registered in the database by the caller)
+    join the queue, so a caller that decides what to train next from what finished (the
+    Optuna search) keeps every slot busy. `planned_slots` then sizes the slots for the runs
+    still to come, and `prepare_configs` are prepared with the first runs' shared data.
     """
 
     def __init__(
@@ -670,6 +676,9 @@ class SweepScheduler:
         prepare_argv: Callable[[Path], list[str]] | None = None,
         host: str | None = None,
         install_signal_handlers: bool = True,
+        refill: Callable[[], Sequence[PlannedRun]] | None = None,
+        planned_slots: int | None = None,
+        prepare_configs: Sequence[dict] = (),
     ) -> None:
         self.db = db
         self.sweep = sweep
@@ -681,6 +690,9 @@ class SweepScheduler:
         self.prepare_argv = prepare_argv
         self.host = host or socket.gethostname()
         self.install_signal_handlers = install_signal_handlers
+        self.refill = refill
+        self.planned_slots = planned_slots
+        self.prepare_configs = list(prepare_configs)
         self.active: dict[str, WorkerProcess] = {}
         self._signals = 0
         self._base_env = dict(os.environ)
@@ -710,10 +722,24 @@ class SweepScheduler:
     def _claimable(self, rows: dict[str, RunRow]) -> list[str]:
         return [rid for rid in self.order if rows.get(rid) and rows[rid].status in CLAIMABLE_STATUSES]
 
+    def _refill_into(self, queue: deque[str]) -> int:
+        """Queue the runs `refill` gives that this scheduler does not know yet; how many."""
+        if self.refill is None:
+            return 0
+        added = 0
+        for run in self.refill():
+            if run.id in self.runs:
+                continue
+            self.runs[run.id] = run
+            self.order.append(run.id)
+            queue.append(run.id)
+            added += 1
+        return added
+
     def _prepare(self, queued: list[str]) -> tuple[int, float]:
         """Run the shared preparation once, in a child process, for every queued run's config."""
         t0 = time.monotonic()
-        configs = [self.runs[rid].config for rid in queued]
+        configs = [self.runs[rid].config for rid in queued] + self.prepare_configs
         prep_dir = self.settings.results_dir / "runs"
         prep_dir.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(prefix=".prepare-", suffix=".json", dir=prep_dir)
@@ -781,7 +807,8 @@ class SweepScheduler:
             queue = deque(self._claimable(rows))
             elsewhere = [rid for rid in self.order if rows.get(rid) and rows[rid].status == "running"]
             gpus = self.gpus if self.gpus is not None else (detect_gpus(self._base_env) if queue or elsewhere else [])
-            slots = plan_slots(len(queue) + len(elsewhere), gpus=gpus, runs_per_gpu=s.runs_per_gpu, jobs=s.jobs)
+            slots = plan_slots(max(len(queue) + len(elsewhere), self.planned_slots or 0), gpus=gpus,
+                               runs_per_gpu=s.runs_per_gpu, jobs=s.jobs)
             outcome.slots = slots
             for note in outcome.notes:
                 self.reporter.note(note)
@@ -814,7 +841,7 @@ class SweepScheduler:
             self.reporter.start(self.sweep, slots, self.runs, len(queue))
             free = list(slots)
             stopping_since: float | None = None
-            last_refresh = 0.0
+            last_refresh = last_refill = 0.0
             last_stale_check = last_beat = time.monotonic()
             while True:
                 now = time.monotonic()
@@ -833,6 +860,7 @@ class SweepScheduler:
                         signal_group(wp.popen, signal.SIGKILL)
 
                 # Reap exited workers.
+                exited = False
                 for rid, wp in list(self.active.items()):
                     rc = wp.popen.poll()
                     if rc is None:
@@ -845,6 +873,7 @@ class SweepScheduler:
                                             "start_s": round(wp.started_at - t0, 3),
                                             "end_s": round(end - t0, 3), "returncode": rc})
                     del self.active[rid]
+                    exited = True
                     free.append(wp.slot)
                     free.sort(key=lambda sl: sl.index)
                     signal_group(wp.popen, signal.SIGKILL)  # stragglers of its group, if any
@@ -854,6 +883,11 @@ class SweepScheduler:
                     self.reporter.exited(self.runs[rid], run_row(record) if record else None, rc, requeued_now)
                     if requeued_now and stopping_since is None:
                         queue.appendleft(rid)
+
+                # A finished run may decide what runs next; an idle slot asks now and then.
+                if stopping_since is None and (exited or (free and not queue and now - last_refill >= s.refresh_s)):
+                    last_refill = now
+                    self._refill_into(queue)
 
                 # Launch into free slots.
                 while stopping_since is None and free and queue:
@@ -901,6 +935,8 @@ class SweepScheduler:
                         continue
                     held = [rid for rid in self.order if rows.get(rid) and rows[rid].status == "running"]
                     if not held:
+                        if self._refill_into(queue):
+                            continue
                         break
                     time.sleep(min(1.0, s.refresh_s))
                     continue

@@ -44,7 +44,7 @@ if TYPE_CHECKING:
     import optuna
 
     from sweep.db import ResultsDB
-    from sweep.executor import Reporter, SweepOutcome, SweepSettings
+    from sweep.executor import PlannedRun, Reporter, SweepOutcome, SweepSettings
 
 STUDY_ATTR = "sgsweep"  # study user attr: how the search is set up (read by workers)
 TRIALS_TABLE = "trials"  # the study's sweep: one row per trial
@@ -543,11 +543,17 @@ ReporterFactory = Callable[[], "Reporter"]
 
 
 class Search:
-    """One `sweep search` invocation: warm start, adopt, ask/train/tell in batches, confirm."""
+    """One `sweep search` invocation: warm start, adopt, ask/train/tell, confirm.
+
+    Up to `parallel()` trials are in flight at once. The scheduler asks for more work each time
+    a run ends, so a trial that finishes early (pruned, diverged, a faster setting) is told at
+    once and the next trial starts in its slots while the others keep training.
+    """
 
     def __init__(self, spec: SweepSpec, db: "ResultsDB", settings: "SweepSettings", reporter: ReporterFactory, *,
                  n_trials: int | None = None, n_parallel: int | None = None, gpus: Sequence[str] | None = None,
-                 note: Callable[[str], None] | None = None, install_signal_handlers: bool = True) -> None:
+                 note: Callable[[str], None] | None = None, install_signal_handlers: bool = True,
+                 scheduler_options: Mapping[str, Any] | None = None) -> None:
         self.spec = spec
         self.search = _search(spec)
         self.db = db
@@ -563,6 +569,8 @@ class Search:
         self.host = socket.gethostname()
         self._n_parallel = n_parallel
         self._prune = self.search.pruner != "none"
+        # Passed on to every SweepScheduler (worker_argv, prepare_argv: other workers, in tests).
+        self.scheduler_options = dict(scheduler_options or {})
 
     # --- parallelism
 
@@ -663,19 +671,72 @@ class Search:
             outcome.adopted.append(t.number)
         return out
 
-    def _schedule(self, sweep: str, runs: Sequence[RunSpec], labels: Mapping[str, str],
-                  trial_of: Mapping[str, int] | None) -> "SweepOutcome":
-        from sweep.executor import PlannedRun, SweepScheduler
+    def _schedule(self, sweep: str, planned: Sequence["PlannedRun"], **options: Any) -> "SweepOutcome":
+        from sweep.executor import SweepScheduler
 
-        trial_of = trial_of or {}
-        # A pruned search's worker reports each validation epoch to its trial: the trial is on its argv.
-        planned = [PlannedRun(id=r.id, config=r.config, seed=r.seed, labels=(labels.get(r.id, ""),),
-                              worker_args=tuple(worker_trial_args(self.search.study, trial_of[r.id]))
-                              if r.id in trial_of else ())
-                   for r in runs]
         sched = SweepScheduler(self.db, sweep, planned, self.settings, self.reporter(), gpus=self.gpus,
-                               install_signal_handlers=self.install_signal_handlers)
+                               install_signal_handlers=self.install_signal_handlers,
+                               **{**self.scheduler_options, **options})
         return sched.run()
+
+    def _planned(self, records: Sequence[TrialRecord]) -> list["PlannedRun"]:
+        """The unfinished runs of `records`' trials, as the scheduler takes them."""
+        from sweep.executor import PlannedRun
+
+        runs: dict[str, RunSpec] = {}
+        labels: dict[str, str] = {}
+        trial_of: dict[str, int] = {}
+        for rec in records:
+            for r in self._runs_of(rec.setting):
+                runs.setdefault(r.id, r)
+                labels.setdefault(r.id, f"trial {rec.number}: {rec.setting.label()}")
+                trial_of.setdefault(r.id, rec.number)  # a run two trials share reports to the first
+        statuses = self.db.statuses(list(runs))
+        # A pruned search's worker reports each validation epoch to its trial: the trial is on its argv.
+        return [PlannedRun(id=r.id, config=r.config, seed=r.seed, labels=(labels[r.id],),
+                           worker_args=tuple(worker_trial_args(self.search.study, trial_of[r.id]))
+                           if self._prune else ())
+                for rid, r in runs.items() if _state_for([statuses.get(rid, "pending")]) is None]
+
+    def _tell_finished(self, study: "optuna.Study", outcome: SearchOutcome, in_flight: list[TrialRecord]) -> None:
+        """Tell every trial of `in_flight` whose runs are all finished; keep the others."""
+        statuses = self.db.statuses([i for rec in in_flight for i in rec.run_ids])
+        still: list[TrialRecord] = []
+        for rec in in_flight:
+            st = [statuses.get(i, "pending") for i in rec.run_ids]
+            if self._tell(study, rec, st):
+                outcome.trials.append(rec)
+                outcome.failed_runs.extend(i for i, x in zip(rec.run_ids, st) if x == "failed")
+            else:
+                still.append(rec)
+        in_flight[:] = still
+
+    def _ask_more(self, study: "optuna.Study", outcome: SearchOutcome, in_flight: list[TrialRecord],
+                  width: int) -> list[TrialRecord]:
+        """Ask trials until `width` are in flight or the study holds n_trials; the new ones.
+        A setting whose runs have finished already is told their result and trains nothing."""
+        started: list[TrialRecord] = []
+        have = len(self._search_trials(study))  # finished and in flight, this search's kind only
+        while len(in_flight) < width and have < self.n_trials:
+            rec = self._ask(study)
+            have += 1
+            self._register([rec])
+            statuses = self.db.statuses(rec.run_ids)
+            if len(statuses) == len(rec.run_ids) and _state_for([statuses[i] for i in rec.run_ids]):
+                rec.reused = True
+                self._tell(study, rec, [statuses[i] for i in rec.run_ids])
+                outcome.trials.append(rec)
+                continue
+            in_flight.append(rec)
+            started.append(rec)
+        return started
+
+    def _prepare_configs(self) -> list[dict[str, Any]]:
+        """One configuration per target the search may ask for, so that the shared preparation
+        builds every target's texts and embeddings before the first trial (the weights do not
+        change what is prepared; any non-zero one makes the run carry its target)."""
+        seed = self.search.seeds[0]
+        return [run_config(self.spec, Setting(t, 1.0, 1.0), seed) for t in self.search.targets]
 
     def run(self, *, confirm: int | None = None) -> SearchOutcome:
         s = self.search
@@ -685,58 +746,40 @@ class Search:
             outcome.warm_started = warm_start(study, self.spec, self.db)
             if outcome.warm_started:
                 self.note(f"warm start: {len(outcome.warm_started)} completed grid setting(s) added as trials")
-        pending = self._adopt(study, outcome)
-        if pending:
-            self.note(f"continuing {len(pending)} trial(s) of an earlier search: {', '.join(str(r.number) for r in pending)}")
+        in_flight = self._adopt(study, outcome)
+        if in_flight:
+            self.note(f"continuing {len(in_flight)} trial(s) of an earlier search: "
+                      f"{', '.join(str(r.number) for r in in_flight)}")
+            self._register(in_flight)
         width = self.parallel()
+
+        def refill() -> list["PlannedRun"]:
+            self._tell_finished(study, outcome, in_flight)
+            return self._planned(self._ask_more(study, outcome, in_flight, width))
+
         while True:
-            have = len(self._search_trials(study))  # finished and in flight, this search's kind only
-            batch = list(pending)
-            pending = []
-            while len(batch) < width and have < self.n_trials:
-                rec = self._ask(study)
-                have += 1
-                statuses = self.db.statuses(rec.run_ids)
-                if len(statuses) == len(rec.run_ids) and _state_for([statuses[i] for i in rec.run_ids]):
-                    # This setting has finished runs: tell their result, train nothing.
-                    rec.reused = True
-                    self._register([rec])
-                    self._tell(study, rec, [statuses[i] for i in rec.run_ids])
-                    outcome.trials.append(rec)
-                    continue
-                batch.append(rec)
-            if not batch:
+            self._tell_finished(study, outcome, in_flight)
+            self._ask_more(study, outcome, in_flight, width)
+            if not in_flight:
                 break
-            self._register(batch)
-            runs: dict[str, RunSpec] = {}
-            labels: dict[str, str] = {}
-            trial_of: dict[str, int] = {}
-            for rec in batch:
-                for r in self._runs_of(rec.setting):
-                    runs.setdefault(r.id, r)
-                    labels.setdefault(r.id, f"trial {rec.number}: {rec.setting.label()}")
-                    if self._prune:
-                        trial_of.setdefault(r.id, rec.number)  # a run two trials share reports to the first
-            statuses = self.db.statuses(list(runs))
-            todo = [r for rid, r in runs.items() if _state_for([statuses.get(rid, "pending")]) is None]
-            if todo:
-                sched = self._schedule(s.study, todo, labels, trial_of)
-                outcome.trained.extend(t for t in sched.trained if t not in outcome.trained)
-                if sched.interrupted:
-                    outcome.interrupted = True
-                if sched.prepare_returncode:
-                    raise InputError(f"the shared preparation failed (exit {sched.prepare_returncode}); "
-                                     "no trial was trained") if sched.prepare_returncode == 2 else RuntimeError(
-                        f"the shared preparation failed (exit {sched.prepare_returncode})")
-            statuses = self.db.statuses(list(runs))
-            for rec in batch:
-                st = [statuses.get(i, "pending") for i in rec.run_ids]
-                if self._tell(study, rec, st):
-                    outcome.trials.append(rec)
-                    outcome.failed_runs.extend(i for i, x in zip(rec.run_ids, st) if x == "failed")
-                elif not outcome.interrupted:
-                    pending.append(rec)  # its run is held by another process: wait for it next round
+            before = [r.number for r in in_flight]
+            sched = self._schedule(s.study, self._planned(in_flight), refill=refill,
+                                   planned_slots=width * len(s.seeds), prepare_configs=self._prepare_configs())
+            outcome.trained.extend(t for t in sched.trained if t not in outcome.trained)
+            if sched.interrupted:
+                outcome.interrupted = True
+            if sched.prepare_returncode:
+                raise InputError(f"the shared preparation failed (exit {sched.prepare_returncode}); "
+                                 "no trial was trained") if sched.prepare_returncode == 2 else RuntimeError(
+                    f"the shared preparation failed (exit {sched.prepare_returncode})")
+            self._tell_finished(study, outcome, in_flight)
             if outcome.interrupted:
+                break
+            if [r.number for r in in_flight] == before and not sched.trained:
+                # Their runs are neither finished nor trainable here (held by a process that
+                # is gone without going stale yet): the next `sweep search` adopts them.
+                outcome.notes.append(f"trial(s) {', '.join(map(str, before))} left running: their runs are "
+                                     "held by another process")
                 break
         if confirm and not outcome.interrupted:
             outcome.confirm = self.confirm(study, confirm)
@@ -769,7 +812,10 @@ class Search:
         all_runs = list({r.id: r for r, _ in rows}.values())
         self.note(f"confirming {len(chosen)} setting(s) with seeds {', '.join(map(str, self.spec.seeds))} "
                   f"as table {CONFIRM_TABLE!r} of sweep {self.spec.name!r}")
-        return self._schedule(self.spec.name, all_runs, labels, None)
+        from sweep.executor import PlannedRun
+
+        return self._schedule(self.spec.name, [PlannedRun(id=r.id, config=r.config, seed=r.seed, labels=(labels[r.id],))
+                                               for r in all_runs])
 
 
 def best_settings(study: "optuna.Study", search: SearchSpec, k: int) -> list[tuple[Setting, list[int]]]:

@@ -241,6 +241,75 @@ def test_worker_side_pruning_reports_to_the_trial(tmp_path: Path) -> None:
 
 
 # --------------------------------------------------------------------------------------------
+# Trials in flight: a fake worker (no training) whose run lasts 2 s per unit of lambda_sg
+# --------------------------------------------------------------------------------------------
+
+SEARCH_FAKE_WORKER = r'''
+import json, os, sys, time
+from sweep.db import ResultsDB
+
+url, run_id, events_file = sys.argv[1:4]
+db = ResultsDB(url)
+config = json.loads(db.get_run(run_id)["config_json"])
+with open(events_file, "a") as f:
+    f.write(json.dumps({"kind": "start", "run": run_id, "t": time.time()}) + "\n")
+t0 = time.monotonic()
+time.sleep(2.0 * config["lambda_sg"])
+db.record_evaluation(run_id, "val", 1, {"l2_avg": 1.0 + config["lambda_sg"], "collision_avg": 0.1})
+db.finish(run_id, "completed", train_seconds=time.monotonic() - t0)
+with open(events_file, "a") as f:
+    f.write(json.dumps({"kind": "end", "run": run_id, "t": time.time()}) + "\n")
+'''
+
+
+def test_a_finished_trial_frees_its_slot_for_the_next_while_others_train(tmp_path: Path) -> None:
+    import io
+
+    from rich.console import Console
+
+    from sweep.executor import SweepSettings
+    from sweep.live import PlainReporter
+    from sweep.search import Search
+
+    search = {"targets": ["scene_graph"], "lambda_sg": {"low": 0.05, "high": 3.0}, "objective": "l2",
+              "sampler": "random", "n_trials": 4, "n_parallel": 2, "seeds": [0], "warm_start": False}
+    spec = load_grid(_smoke(tmp_path / "g.yaml", seeds=[0], search=search))
+    url = _url(tmp_path / "r.db")
+    db = ResultsDB(url)
+    db.register_sweep(spec, expand(spec))
+    study = open_study(spec, url)
+    # Trial 0 is long (6 s); trials 1-3 are short (0.2 s each, and a worker's start-up).
+    for lam in (3.0, 0.1, 0.11, 0.12):
+        study.enqueue_trial({"target": "scene_graph", "lambda_sg": lam})
+    worker = tmp_path / "worker.py"
+    worker.write_text(SEARCH_FAKE_WORKER)
+    events = tmp_path / "events.jsonl"
+    events.touch()
+    settings = SweepSettings(results_dir=tmp_path / "results", db_url=url, jobs=2, stale_after_s=30,
+                             max_attempts=2, heartbeat_s=0.5, poll_s=0.05, refresh_s=0.2, grace_s=10.0,
+                             progress=False)
+    options = {"worker_argv": lambda run, slot, attempt: [sys.executable, str(worker), url, run.id, str(events)],
+               "prepare_argv": lambda configs: [sys.executable, "-c", "pass"]}
+    job = Search(spec, db, settings, lambda: PlainReporter(Console(file=io.StringIO()), stale_after_s=30),
+                 gpus=[], install_signal_handlers=False, scheduler_options=options)
+    outcome = job.run()
+
+    assert [t.state for t in outcome.trials] == ["COMPLETE"] * 4 and outcome.exit_code == 0
+    by_lambda = {t.setting.lambda_sg: t.run_ids[0] for t in outcome.trials}
+    times = {}
+    for e in map(json.loads, events.read_text().splitlines()):
+        times.setdefault(e["run"], {})[e["kind"]] = e["t"]
+    long_run = times[by_lambda[3.0]]
+    # Trial 2 was asked when trial 1 ended, not when the long trial 0 did (as a batch of two
+    # would have it): it ran in the freed slot while trial 0 was still training.
+    short = [times[by_lambda[lam]] for lam in (0.1, 0.11, 0.12)]
+    assert short[0]["end"] < short[1]["start"] < long_run["end"]
+    assert short[1]["end"] <= short[2]["start"]  # one slot for the short trials, one after another
+    told = optuna.load_study(study_name=spec.search.study, storage=url).trials
+    assert sorted(t.value for t in told) == pytest.approx([1.1, 1.11, 1.12, 4.0])
+
+
+# --------------------------------------------------------------------------------------------
 # End to end through the CLI
 # --------------------------------------------------------------------------------------------
 
