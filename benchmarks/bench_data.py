@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import shutil
 import sys
 import time
@@ -23,6 +22,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from machine_info import cpu_model  # noqa: E402
+
 from model.config import DataConfig  # noqa: E402
 from model.data.cache import (  # noqa: E402
     SYNTHETIC_VERSION,
@@ -31,16 +32,6 @@ from model.data.cache import (  # noqa: E402
     prepare_cache,
     synthetic_root_name,
 )
-
-
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 def time_generation(data: DataConfig, root: Path, *, reuse: bool, workers: int | None) -> None:

@@ -11,24 +11,18 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import time
 
 import numpy as np
+from machine_info import cpu_model
 
-from model.data.records import AGENT_RANGE_X_M, AGENT_RANGE_Y_M, FUTURE_STEPS, KEYFRAME_INTERVAL_S
+from model.data.records import (
+    AGENT_RANGE_X_M,
+    AGENT_RANGE_Y_M,
+    FUTURE_STEPS,
+    KEYFRAME_INTERVAL_S,
+)
 from model.metrics import planning_metrics
-
-
-def cpu_model() -> str:
-    try:
-        with open("/proc/cpuinfo", encoding="utf-8") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 def make_batch(rng: np.random.Generator, n: int, a: int):

@@ -22,6 +22,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from machine_info import cpu_model  # noqa: E402
+
 from sweep.db import ResultsDB  # noqa: E402
 from sweep.grid import expand, load_grid, load_grid_text  # noqa: E402
 from sweep.report import write_report  # noqa: E402
@@ -29,16 +31,6 @@ from sweep.report_tables import report_tables  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 METRICS = [f"{n}_{h}" for n in ("l2", "collision") for h in ("1s", "2s", "3s", "avg")] + ["loss", "loss_sg"]
-
-
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 def big_grid(settings: int, seeds: int) -> str:

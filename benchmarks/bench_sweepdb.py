@@ -23,20 +23,12 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from machine_info import cpu_model  # noqa: E402
+
 from sweep.db import ResultsDB, sqlite_file  # noqa: E402
 from sweep.grid import expand, load_grid_text  # noqa: E402
 
 METRICS = [f"{n}_{h}" for n in ("l2", "collision") for h in ("1s", "2s", "3s", "avg")] + ["loss", "loss_sg"]
-
-
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 def grid_text(settings: int, seeds: int) -> str:

@@ -21,6 +21,7 @@ import time
 
 import numpy as np
 import torch
+from machine_info import cpu_model
 
 from model.config import SceneGraphConfig, TextConfig
 from model.data.records import Box
@@ -88,17 +89,6 @@ def scene_graph_texts(n: int, tokenizer, lo: int, hi: int, seed: int = 0) -> tup
     if len(texts) < n:
         raise SystemExit(f"only {len(texts)} texts of {lo}..{hi} word pieces were generated")
     return texts, np.asarray(lengths)
-
-
-def cpu_model() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 def main() -> int:

@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import resource
 import subprocess
 import sys
@@ -24,18 +23,9 @@ import time
 from pathlib import Path
 
 import numpy as np
+from machine_info import cpu_model
 
 SIZES = {"tiny": (64, 112), "small": (64, 112), "paper": (384, 640)}  # (height, width)
-
-
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 class _MemmapCache:

@@ -17,23 +17,13 @@ import time
 
 import numpy as np
 import torch
+from machine_info import cpu_model
 
 from model.errors import InputError
 from model.scene_graph import build_scene_graph, serialize_caption, serialize_structured
 from model.scene_graph.__main__ import scene_graph_config
 
 TOKEN_LIMIT = 256
-
-
-def _cpu_model() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 def _describe(name: str, values: np.ndarray) -> str:
@@ -82,7 +72,7 @@ def main() -> int:
     n_boxes = np.array([len(f.boxes) for f in frames], dtype=np.int64)
     s_len, c_len = lengths(structured), lengths(captions)
 
-    print(f"machine: {platform.node()}  nproc {os.cpu_count()}  cpu {_cpu_model()}  torch threads {torch.get_num_threads()}")
+    print(f"machine: {platform.node()}  nproc {os.cpu_count()}  cpu {cpu_model()}  torch threads {torch.get_num_threads()}")
     print(f"data: {args.dataroot} {args.version}  frames {len(frames)}  config overrides {args.overrides or 'none'}")
     print(f"build + serialise: {build_s:.3f} s for {len(frames)} frames ({1e3 * build_s / max(len(frames), 1):.2f} ms/frame)")
     print(f"annotated boxes/frame: mean {n_boxes.mean():.1f}  max {n_boxes.max()}")

@@ -1,0 +1,20 @@
+"""The machine a benchmark ran on, for the line every benchmark prints first.
+
+Imported by the scripts beside it (`python benchmarks/bench_*.py` puts this folder on the path).
+"""
+
+from __future__ import annotations
+
+import platform
+
+
+def cpu_model() -> str:
+    """The CPU's model name (Linux: /proc/cpuinfo), else what `platform` knows."""
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
