@@ -763,8 +763,12 @@ class Search:
             if not in_flight:
                 break
             before = [r.number for r in in_flight]
+            # Slots for the trials still to come, no more: on CPU more slots mean fewer threads each.
+            to_ask = max(0, self.n_trials - len(self._search_trials(study)))
+            trials_at_once = max(len(in_flight), min(width, len(in_flight) + to_ask))
             sched = self._schedule(s.study, self._planned(in_flight), refill=refill,
-                                   planned_slots=width * len(s.seeds), prepare_configs=self._prepare_configs())
+                                   planned_slots=trials_at_once * len(s.seeds),
+                                   prepare_configs=self._prepare_configs())
             outcome.trained.extend(t for t in sched.trained if t not in outcome.trained)
             if sched.interrupted:
                 outcome.interrupted = True
