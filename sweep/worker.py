@@ -405,12 +405,15 @@ def forked_main(args: list[str], env: dict[str, str], log_path: str | None) -> N
         code = exc.code if isinstance(exc.code, int) else EXIT_FAILED
     except BaseException:
         traceback.print_exc()
+    try:
+        sys.stdout.flush()
+        sys.stderr.flush()
     finally:
-        try:
-            sys.stdout.flush()
-            sys.stderr.flush()
-        finally:
-            os._exit(code)
+        # Through multiprocessing's own exit path, not os._exit: it runs the finalizers that
+        # unregister semaphores a library made here (tqdm's lock) from the resource tracker
+        # this process shares with the sweep, which would otherwise report them as leaked.
+        # That path exits with os._exit too, so torch's slow teardown is still skipped.
+        raise SystemExit(code)
 
 
 if __name__ == "__main__":
