@@ -346,12 +346,12 @@ class ForkLauncher:
     # avoids that for a script, and preloading sweep.cli makes it cheap for `python -m`).
     PRELOAD = ("__main__", "sweep.cli", "sweep.worker", "sweep.db", "model.train")
 
-    def __init__(self, args: WorkerArgs) -> None:
+    def __init__(self, args: WorkerArgs, *, preload: Sequence[str] = ()) -> None:
         import multiprocessing
 
         self.args = args
         self.ctx = multiprocessing.get_context("forkserver")
-        self.ctx.set_forkserver_preload(list(self.PRELOAD))
+        self.ctx.set_forkserver_preload(list(self.PRELOAD) + [m for m in preload if m not in self.PRELOAD])
 
     def warm_up(self) -> None:
         """Start the server now (its imports overlap the shared preparation)."""
@@ -661,6 +661,7 @@ class SweepScheduler:
     join the queue, so a caller that decides what to train next from what finished (the
     Optuna search) keeps every slot busy. `planned_slots` then sizes the slots for the runs
     still to come, and `prepare_configs` are prepared with the first runs' shared data.
+    `preload` names further modules for the fork server to import once for every worker.
     """
 
     def __init__(
@@ -679,6 +680,7 @@ class SweepScheduler:
         refill: Callable[[], Sequence[PlannedRun]] | None = None,
         planned_slots: int | None = None,
         prepare_configs: Sequence[dict] = (),
+        preload: Sequence[str] = (),
     ) -> None:
         self.db = db
         self.sweep = sweep
@@ -699,7 +701,7 @@ class SweepScheduler:
         self._exec = ExecLauncher(worker_argv or default_worker_argv(settings), self._base_env)
         self.launcher: ExecLauncher | ForkLauncher = self._exec
         if worker_argv is None and settings.launch == "fork" and fork_available():
-            self.launcher = ForkLauncher(default_worker_args(settings))
+            self.launcher = ForkLauncher(default_worker_args(settings), preload=preload)
 
     # --- signals
 

@@ -674,8 +674,10 @@ class Search:
     def _schedule(self, sweep: str, planned: Sequence["PlannedRun"], **options: Any) -> "SweepOutcome":
         from sweep.executor import SweepScheduler
 
+        # A pruned run's worker reports to its trial through Optuna: imported once, in the fork server.
+        preload = ("optuna", "sweep.search") if self._prune else ()
         sched = SweepScheduler(self.db, sweep, planned, self.settings, self.reporter(), gpus=self.gpus,
-                               install_signal_handlers=self.install_signal_handlers,
+                               install_signal_handlers=self.install_signal_handlers, preload=preload,
                                **{**self.scheduler_options, **options})
         return sched.run()
 
