@@ -147,6 +147,23 @@ def test_key_covers_content_fields_only():
             != cache_key(cache_key_fields(real, Path("/b"), "v1.0-mini")))
 
 
+def test_an_edited_real_root_gets_a_new_cache(tmp_path):
+    root = write_tiny_root(tmp_path / "root")
+    data = tiny_config(root)
+    key = cache_key(cache_key_fields(data, root, VERSION))
+    assert cache_key(cache_key_fields(data, root, VERSION)) == key  # stable while nothing changes
+    table = root / VERSION / "sample_annotation.json"
+    rows = json.loads(table.read_text())
+    rows[0]["translation"][0] += 1.0  # a corrected box
+    table.write_text(json.dumps(rows))
+    assert cache_key(cache_key_fields(data, root, VERSION)) != key
+    # The same content written anew counts as new too (size and mtime, not a hash).
+    edited = cache_key(cache_key_fields(data, root, VERSION))
+    stamp = table.stat().st_mtime_ns
+    os.utime(table, ns=(stamp + 10**9, stamp + 10**9))
+    assert cache_key(cache_key_fields(data, root, VERSION)) != edited
+
+
 CONCURRENT_SCRIPT = """
 import json, sys, time
 from pathlib import Path

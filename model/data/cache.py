@@ -1,7 +1,8 @@
 """The prepared data cache: every frame's images at model resolution, targets and metadata.
 
 One cache per data configuration lives in `results_dir/cache/<key>/`, where the key hashes
-the content-relevant `DataConfig` fields and `CACHE_FORMAT_VERSION`. It is built once, under
+the content-relevant `DataConfig` fields and `CACHE_FORMAT_VERSION` (and, for a real root,
+the size and mtime of its JSON tables: see table_stamps). It is built once, under
 a file lock (concurrent processes wait, then reuse it), into a temporary folder that is
 renamed into place when complete, and is read-only afterwards. Layout:
 
@@ -143,8 +144,31 @@ def cache_key_fields(data: DataConfig, dataroot: Path, version: str) -> dict[str
                       synthetic_image_width=data.synthetic_image_width,
                       synthetic_image_height=data.synthetic_image_height, version=version)
     else:
-        fields.update(dataroot=str(Path(dataroot).resolve()), version=version)
+        fields.update(dataroot=str(Path(dataroot).resolve()), version=version,
+                      tables=table_stamps(Path(dataroot) / version))
     return fields
+
+
+def table_stamps(folder: Path) -> dict[str, list[int]]:
+    """{table file: [size, mtime_ns]} of a nuScenes version folder's JSON tables.
+
+    Part of a real root's cache key, so that a root whose annotations were edited or replaced
+    gets a new cache instead of the old frames. Hashing the tables would be exact but reads
+    gigabytes for v1.0-trainval; size and mtime are what make(1) trusts. A copy that does not
+    keep mtimes builds the cache again (slow, never wrong). Edited images are not detected.
+    """
+    try:
+        entries = sorted(Path(folder).glob("*.json"))
+    except OSError:
+        return {}
+    out: dict[str, list[int]] = {}
+    for p in entries:
+        try:
+            st = p.stat()
+        except OSError:
+            continue
+        out[p.name] = [int(st.st_size), int(st.st_mtime_ns)]
+    return out
 
 
 def cache_key(fields: dict[str, Any]) -> str:
