@@ -423,8 +423,12 @@ def test_stop_cancels_running_workers_and_a_rerun_continues(tmp_path):
     sched = fs.scheduler(jobs=2)
 
     def stop_after_first_evaluation():
+        # Once two workers run at once (each has its SIGTERM handler before its "start" event)
+        # and one has evaluated: a worker still importing when the stop comes would die of the
+        # signal without recording it, which is not what this test is about.
         for _ in range(400):
-            if fs.events("evaluation"):
+            running = {e["run"] for e in fs.events("start")} - {e["run"] for e in fs.events("end")}
+            if len(running) >= 2 and fs.events("evaluation"):
                 sched.request_stop()
                 return
             time.sleep(0.05)
