@@ -27,7 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from model.data.records import FUTURE_STEPS  # noqa: E402
 from model.data.synthetic import simulate_scene  # noqa: E402
-from model.data.synthetic.generation import ego_commands  # noqa: E402
+from model.data.synthetic.generation import ego_commands, ego_future  # noqa: E402
 
 
 def frame_features(state, k: int, command: int) -> list[float]:
@@ -47,14 +47,7 @@ def frame_features(state, k: int, command: int) -> list[float]:
 
 
 def future(state, k: int) -> np.ndarray:
-    kf = state.keyframe_steps
-    ox, oy, oyaw = state.ego_origin(int(kf[k]))
-    c, s = np.cos(oyaw), np.sin(oyaw)
-    out = []
-    for j in range(1, FUTURE_STEPS + 1):
-        x, y, _ = state.ego_origin(int(kf[k + j]))
-        out.append([c * (x - ox) + s * (y - oy), -s * (x - ox) + c * (y - oy)])
-    return np.asarray(out).ravel()
+    return ego_future(state, k).ravel()
 
 
 def l2(pred: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
@@ -69,6 +62,8 @@ def main() -> None:
     p.add_argument("--scenes", type=int, default=50)
     p.add_argument("--seed", type=int, default=3)
     a = p.parse_args()
+    if a.scenes < 5:
+        p.error(f"--scenes must be at least 5 (every 5th scene is the val split), got {a.scenes}")
     x, y, cmd, scene, speed = [], [], [], [], []
     for i in range(a.scenes):
         state = simulate_scene(i, a.seed)

@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 from filelock import FileLock
 
-from model.atomic_file import atomic_open
+from model.atomic_file import write_atomic
 from model.config import RunConfig, SceneGraphConfig, TextConfig
 from model.errors import DataError, InputError
 
@@ -150,7 +150,7 @@ def _ensure_texts(cache: Any, sg: SceneGraphConfig, *, progress: bool) -> Path:
             "scene_graph_config": asdict(sg),
             "texts": texts,
         }
-        _write_json_atomic(path, payload)
+        write_atomic(path, json.dumps(payload))
     return path
 
 
@@ -203,8 +203,3 @@ def _read_texts(path: Path, cache: Any) -> dict[str, list[str]]:
     payload = _load_texts_file(path)
     _check_texts(payload, path, cache)
     return payload["texts"]
-
-
-def _write_json_atomic(path: Path, payload: dict) -> None:
-    with atomic_open(path, "w") as f:
-        json.dump(payload, f)

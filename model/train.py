@@ -33,7 +33,7 @@ from typing import Any, Literal
 import numpy as np
 import torch
 
-from model.atomic_file import atomic_open
+from model.atomic_file import atomic_open, write_atomic
 from model.config import RunConfig, TrainConfig
 from model.dataset import FramePairDataset, frame_images
 from model.errors import DataError, InputError
@@ -253,11 +253,6 @@ def _save_atomic(obj: Any, path: Path) -> None:
         torch.save(obj, f)
 
 
-def _write_text_atomic(path: Path, text: str) -> None:
-    with atomic_open(path, "w") as f:
-        f.write(text)
-
-
 def _load_latest_checkpoint(run_dir: Path, cfg: RunConfig) -> dict | None:
     """The newest readable checkpoint; a damaged one (e.g. a crash while copying) is skipped."""
     for epoch, path in checkpoint_paths(run_dir):
@@ -465,7 +460,7 @@ def train(
             history = [Evaluation(**e) for e in state["history"]]
             resumed_from = start_epoch
         else:
-            _write_text_atomic(run_dir / "config.json", json.dumps(cfg.to_dict(), indent=2, sort_keys=True))
+            write_atomic(run_dir / "config.json", json.dumps(cfg.to_dict(), indent=2, sort_keys=True))
 
         timings = {"data": 0.0, "forward": 0.0, "backward": 0.0, "optimiser": 0.0, "evaluation": 0.0}
         final_metrics = history[-1].metrics if history else {}

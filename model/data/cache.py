@@ -157,12 +157,8 @@ def table_stamps(folder: Path) -> dict[str, list[int]]:
     gigabytes for v1.0-trainval; size and mtime are what make(1) trusts. A copy that does not
     keep mtimes builds the cache again (slow, never wrong). Edited images are not detected.
     """
-    try:
-        entries = sorted(Path(folder).glob("*.json"))
-    except OSError:
-        return {}
     out: dict[str, list[int]] = {}
-    for p in entries:
+    for p in sorted(Path(folder).glob("*.json")):  # a missing folder has none
         try:
             st = p.stat()
         except OSError:

@@ -68,19 +68,23 @@ def split_scenes(names: list[str], seed: int) -> dict[str, list[str]]:
     return {"train": [n for n in names if n not in val], "val": val}
 
 
+def ego_future(state: SceneState, k: int) -> np.ndarray:
+    """The ego's next FUTURE_STEPS keyframe positions in keyframe k's ego frame, [6, 2]
+    (keyframe k + FUTURE_STEPS must exist)."""
+    kf = state.keyframe_steps
+    ox, oy, oyaw = state.ego_origin(int(kf[k]))
+    c, s = np.cos(oyaw), np.sin(oyaw)
+    fut = []
+    for j in range(1, FUTURE_STEPS + 1):
+        x, y, _ = state.ego_origin(int(kf[k + j]))
+        fut.append([c * (x - ox) + s * (y - oy), -s * (x - ox) + c * (y - oy)])
+    return np.array(fut)
+
+
 def ego_commands(state: SceneState) -> list[int]:
     """LAW's command for every keyframe whose 6 future keyframes exist in the scene."""
-    out = []
-    kf = state.keyframe_steps
-    for k in range(len(kf) - FUTURE_STEPS):
-        ox, oy, oyaw = state.ego_origin(int(kf[k]))
-        c, s = np.cos(oyaw), np.sin(oyaw)
-        fut = []
-        for j in range(1, FUTURE_STEPS + 1):
-            x, y, _ = state.ego_origin(int(kf[k + j]))
-            fut.append([c * (x - ox) + s * (y - oy), -s * (x - ox) + c * (y - oy)])
-        out.append(command_from_future(np.array(fut), np.ones(FUTURE_STEPS, bool)))
-    return out
+    return [command_from_future(ego_future(state, k), np.ones(FUTURE_STEPS, bool))
+            for k in range(len(state.keyframe_steps) - FUTURE_STEPS)]
 
 
 def render_scene(state: SceneState, width: int, height: int, jpeg_quality: int):
