@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Set up sgsweep on a fresh machine: a virtualenv in .venv with the project installed.
 #   bash scripts/setup.sh          # to run sweeps
-#   bash scripts/setup.sh --test   # also the test tools and pdflatex (for the report test)
+#   bash scripts/setup.sh --test   # also the test tools, pdflatex (for the report test), and
+#                                  # submitit, Ray, slurm-wlm and munge (the cluster backends' tests)
 # On a machine with a GPU, install your own CUDA build of torch into .venv first
 # (or set SGSWEEP_TORCH="" to keep whatever torch is installed); the default pins the
 # CPU build that a machine without a GPU needs.
@@ -23,6 +24,14 @@ fi
 
 if [ "$with_tests" = 1 ]; then
     python -m pip install -q -e '.[test]'
+    # The SLURM and Ray backends' tests: their clients, and Debian's slurm-wlm and munge for
+    # the single-node cluster the tests start (tests/cluster_engines.py).
+    python -m pip install -q -e '.[slurm,ray]'
+    if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
+        bash scripts/slurm_cluster.sh install
+    else
+        echo "note: slurm-wlm and munge need root and apt-get; the SLURM tests will be skipped" >&2
+    fi
     if ! command -v pdflatex >/dev/null 2>&1 || ! kpsewhich booktabs.sty >/dev/null 2>&1; then
         if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
             apt-get update -qq >/dev/null

@@ -1,0 +1,50 @@
+"""The cluster engines the SLURM and Ray backends run on come up here, and run work."""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+
+import pytest
+
+from cluster_engines import ray_head, slurm_cluster  # noqa: F401 - fixtures
+
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(600)]
+
+
+def test_slurm_cluster_runs_a_batch_job(slurm_cluster, tmp_path):
+    out = tmp_path / "out.txt"
+    done = subprocess.run(["sbatch", "--wait", "--time=2", "--mem=100M", f"--output={out}",
+                           "--wrap", "echo job $SLURM_JOB_ID on $(hostname -s)"],
+                          capture_output=True, text=True, timeout=180)
+    assert done.returncode == 0, done.stderr
+    assert f"on {socket.gethostname().split('.')[0]}" in out.read_text()
+
+
+def test_submitit_job_array_runs_every_task(slurm_cluster, tmp_path):
+    import submitit
+
+    ex = submitit.SlurmExecutor(folder=tmp_path / "%j")
+    ex.update_parameters(time=2, cpus_per_task=1, mem="200MB", array_parallelism=2, stderr_to_stdout=True)
+    # A function the nodes can import by name (a test module's would not be).
+    jobs = ex.map_array(os.getenv, ["SLURM_ARRAY_TASK_ID"] * 3)
+    array = {j.job_id.split("_")[0] for j in jobs}
+    assert len(array) == 1  # one array, not three jobs
+    assert sorted(j.result() for j in jobs) == ["0", "1", "2"]
+
+
+def test_ray_head_runs_tasks(ray_head):
+    import ray
+
+    ray.init(address=ray_head.address, log_to_driver=False, configure_logging=False)
+    try:
+        @ray.remote(num_cpus=1)
+        def where(i: int) -> tuple[int, int]:
+            return i, os.getpid()
+
+        got = ray.get([where.remote(i) for i in range(4)], timeout=120)
+        assert sorted(i for i, _ in got) == [0, 1, 2, 3]
+        assert all(pid != os.getpid() for _, pid in got)
+    finally:
+        ray.shutdown()
