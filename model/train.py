@@ -38,6 +38,7 @@ from model.config import RunConfig, TrainConfig
 from model.dataset import FramePairDataset, frame_images
 from model.errors import DataError, InputError
 from model.export import export_inference_model
+from model.grounding import FLOOR_KEY, alignment_outputs, grounding_metrics, loss_sg_floor
 from model.law import (
     LOSS_KEYS,
     FramePairTargets,
@@ -72,7 +73,7 @@ __all__ = [
 class Evaluation:
     epoch: int  # epochs completed when it was taken (1 = after the first epoch)
     split: str
-    metrics: dict[str, float]  # METRIC_KEYS and the loss terms (LOSS_KEYS present for the run)
+    metrics: dict[str, float]  # METRIC_KEYS, the loss terms (LOSS_KEYS present for the run), GROUNDING_KEYS with a head
 
 
 @dataclass
@@ -289,7 +290,8 @@ def evaluate(
     batch_size: int = 32,
     amp: bool = False,
 ) -> dict[str, float]:
-    """Planning metrics (frames with ego_future_valid) and loss terms (all frames) of `frames`.
+    """Planning metrics (frames with ego_future_valid) and loss terms (all frames) of `frames`,
+    and, with an alignment head, the retrieval diagnostics of model.grounding (all frames).
 
     Every frame the evaluation touches (each frame t and its target frame t+1) goes through
     E_vis once; the plans and the loss terms are computed from those latents.
@@ -314,6 +316,8 @@ def evaluate(
     dataset = FramePairDataset(cache, frames, embeddings)
     sums: dict[str, float] = {}
     predictions = []
+    aligned = model.alignment_head is not None and embeddings is not None
+    head_outputs: list[tuple[torch.Tensor, torch.Tensor]] = []
     for start in range(0, len(frames), batch_size):
         positions = np.arange(start, min(start + batch_size, len(frames)))
         targets: FramePairTargets = _targets_only(dataset, positions).to(device)
@@ -321,6 +325,8 @@ def evaluate(
         with autocast:
             terms = objective_from_latents(model, v_t, v_next, targets, weights)
             offsets = model.law.plan_offsets(v_t, targets.command)
+            if aligned:
+                head_outputs.append(alignment_outputs(model, v_t, offsets))
         predictions.append(offsets_to_waypoints(offsets.float()).cpu())
         for k, v in terms.as_floats().items():
             sums[k] = sums.get(k, 0.0) + v * len(positions)
@@ -336,6 +342,10 @@ def evaluate(
         valid=valid,
     )
     metrics.update({k: v / len(frames) for k, v in sums.items()})
+    if aligned:
+        p_t, p_next = (torch.cat(parts) for parts in zip(*head_outputs))
+        metrics.update(grounding_metrics(p_t, p_next, np.asarray(embeddings)[frames],
+                                         np.asarray(embeddings)[target_frames]))
     return metrics
 
 
@@ -439,6 +449,8 @@ def train(
     steps_per_epoch = math.ceil(per_epoch / tc.batch_size)
     weights = loss_weights(cfg)
     amp = tc.amp and torch_device.type == "cuda"
+    # What a head that ignores its input reaches; reported beside every val L_SG.
+    floor = {} if embeddings is None else {FLOOR_KEY: loss_sg_floor(np.asarray(embeddings)[train_frames])}
 
     with _torch_settings(tc.num_threads, deterministic=torch_device.type == "cpu"):
         _seed_everything(cfg.seed)
@@ -522,7 +534,7 @@ def train(
 
                 t_eval = time.perf_counter()
                 metrics = evaluate(model, cache, val_frames, embeddings, weights, device=torch_device,
-                                   batch_size=tc.eval_batch_size, amp=amp)
+                                   batch_size=tc.eval_batch_size, amp=amp) | floor
                 timings["evaluation"] += time.perf_counter() - t_eval
                 evaluation = Evaluation(epoch=epoch + 1, split="val", metrics=metrics)
                 history.append(evaluation)
