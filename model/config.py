@@ -107,6 +107,11 @@ class TextConfig:
     # Weights' dtype while embedding. "auto": bfloat16 (float16 where bf16 is unsupported) for
     # qwen3 on CUDA, float32 otherwise. Part of the embedding cache key: dtypes differ in output.
     dtype: Literal["auto", "float32", "bfloat16", "float16"] = "auto"
+    # What the alignment loss sees (model/text/target_transform.py), fitted on the train split:
+    # "none" (the paper), "center" (minus the mean train target) or "whiten" (PCA whitening,
+    # eigenvalues + whiten_epsilon x their mean); both renormalise.
+    target_transform: Literal["none", "center", "whiten"] = "none"
+    whiten_epsilon: float = 1e-2
 
 
 @dataclass
@@ -169,6 +174,8 @@ class RunConfig:
             raise InputError("lambda_sg and lambda_temp must be >= 0")
         if self.target == "none" and (self.lambda_sg or self.lambda_temp):
             raise InputError("target 'none' needs lambda_sg = lambda_temp = 0")
+        if not self.text.whiten_epsilon > 0:
+            raise InputError(f"text.whiten_epsilon: must be > 0, got {self.text.whiten_epsilon}")
         if self.data.source == "nuscenes" and not self.data.dataroot:
             raise InputError("data.dataroot is required when data.source is 'nuscenes'")
         # Imported here: the scene-graph package imports this module for SceneGraphConfig.

@@ -8,7 +8,8 @@
    written atomically under a file lock;
 3. the frozen text encoder's embedding z of each text, for the target type(s) asked for,
    through the shared embedding store `cache.root/embeddings/` (each distinct text embedded
-   once ever; its own lock).
+   once ever; its own lock), then `text.target_transform` fitted on the train frames and
+   stored in `cache.root/embeddings/transforms/` (model/text/target_transform.py).
 
 A second call finds all three and only reads them. The orchestrator calls it once per
 `preparation_key` (with `targets=` every type its sweep uses) before launching runs, so no
@@ -110,6 +111,7 @@ def prepare(
         return data
 
     from model.text import embed_texts_cached, load_encoder
+    from model.text.target_transform import fitted_target_transform
 
     encoder = load_encoder(cfg.text)
     texts = _read_texts(texts_path, cache)
@@ -117,7 +119,10 @@ def prepare(
         z, stats = embed_texts_cached(
             encoder, texts[target], cache.root / "embeddings", progress=progress, description=target
         )
-        data.embeddings[target] = z
+        transform, _ = fitted_target_transform(
+            cfg.text.target_transform, z[cache.indices("train")], cache.root / "embeddings" / "transforms",
+            encoder_key=encoder.key, target=target, whiten_epsilon=cfg.text.whiten_epsilon)
+        data.embeddings[target] = transform(z)
         data.embedding_stats[target] = stats
         if progress or stats.n_truncated:
             # Truncation silently changes the target; say it even when asked to be quiet.
