@@ -18,11 +18,18 @@ cell (tests/test_metrics.py checks it against a grid-building reference).
 
 Samples: `planning_metrics` evaluates every sample it is given, or only those its optional
 `valid` mask (pass `ego_future_valid`) selects.
+
+`python -m model.metrics --explain RUN_DIR` breaks a trained run's val collisions down by
+command, ego speed, actor class, side and step, beside the reference planners'
+(model/collision_breakdown.py).
 """
 
 from __future__ import annotations
 
+import argparse
+import json
 import sys
+from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
@@ -233,6 +240,38 @@ def _box_collisions(
     return out
 
 
+def _errors(p: np.ndarray, g: np.ndarray, boxes: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """L2 error [N, 6] and the steps the collision metric counts [N, 6] (checked inputs)."""
+    diff = p - g
+    dist_m = np.hypot(diff[..., 0], diff[..., 1])  # hypot: no overflow on far-off plans
+    pred_col, gt_col = _box_collisions(p, g, boxes, mask)
+    return dist_m, pred_col & ~gt_col  # a step the ground truth collides on counts 0, stays in the mean
+
+
+def average_weights() -> np.ndarray:
+    """Weight of each step t = 1..6 in the stp3 averages: l2_avg = mean_n sum_t w_t dist[n, t], and
+    collision_avg likewise with 100 x counted. Step 1 counts in all three horizons."""
+    w = np.zeros(FUTURE_STEPS)
+    for k in HORIZONS_S:
+        steps = STEPS_PER_SECOND * k
+        w[:steps] += 1.0 / steps
+    return w / len(HORIZONS_S)
+
+
+def sample_contributions(pred: Any, gt: Any, agent_boxes: Any, agent_mask: Any) -> dict[str, np.ndarray]:
+    """Each sample's share of l2_avg and collision_avg (stp3): their means over the samples are
+    planning_metrics' averages, so a subset's or a resample's metric is a mean of these."""
+    p, g = _float_array(pred, "pred"), _float_array(gt, "gt")
+    _check_trajectory(p, "pred")
+    _check_trajectory(g, "gt")
+    boxes = _float_array(agent_boxes, "agent_boxes", convert=False)
+    mask = _bool_array(agent_mask, "agent_mask")
+    _check_agents(boxes, mask, p.shape[0])
+    dist_m, counted = _errors(p, g, boxes, mask)
+    w = average_weights()
+    return {"l2_avg": dist_m @ w, "collision_avg": 100.0 * (counted @ w)}
+
+
 def planning_metrics(
     pred: Any,
     gt: Any,
@@ -276,10 +315,7 @@ def planning_metrics(
     if p.shape[0] == 0:
         raise ValueError("planning_metrics: no samples to evaluate (N = 0 after the valid mask)")
 
-    diff = p - g
-    dist_m = np.hypot(diff[..., 0], diff[..., 1])  # [N, 6]; hypot: no overflow on far-off plans
-    pred_col, gt_col = _box_collisions(p, g, boxes, mask)
-    counted = pred_col & ~gt_col  # a step the ground truth collides on counts 0, stays in the mean
+    dist_m, counted = _errors(p, g, boxes, mask)
 
     out: dict[str, float] = {}
     for k in HORIZONS_S:
@@ -291,3 +327,26 @@ def planning_metrics(
         out[f"collision_{k}s"] = float(100.0 * counted[:, : STEPS_PER_SECOND * k].mean())
     out["collision_avg"] = float(np.mean([out[f"collision_{k}s"] for k in HORIZONS_S]))
     return {key: out[key] for key in METRIC_KEYS}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m model.metrics", description="Explain a run's planning metric.")
+    parser.add_argument("--explain", type=Path, metavar="RUN_DIR", required=True,
+                        help="a trained run's folder (config.json, model.pt): where its val collisions happen")
+    parser.add_argument("--results-dir", type=Path, help="data and caches (default: RUN_DIR/../..)")
+    parser.add_argument("--json", action="store_true", help="print the breakdowns as JSON")
+    args = parser.parse_args(argv)
+    from model.collision_breakdown import explain_run, format_breakdowns
+    from model.errors import InputError
+
+    try:
+        breakdowns = explain_run(args.explain, args.results_dir)
+    except InputError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(json.dumps([b.to_dict() for b in breakdowns], indent=2) if args.json else format_breakdowns(breakdowns))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
