@@ -123,3 +123,41 @@ def _finite(v: object) -> bool:
         return v is not None and math.isfinite(float(v))  # type: ignore[arg-type]
     except (TypeError, ValueError):
         return False
+
+
+# -- power -----------------------------------------------------------------------------------
+
+
+def paired_t_power(effect: float, sd_difference: float, n: int, alpha: float = 0.05) -> float:
+    """Power of the two-sided paired t-test over n matched seeds to find a true mean
+    difference `effect` when one seed's difference has standard deviation `sd_difference`
+    (the noncentral t distribution, df = n - 1)."""
+    if n < MIN_MATCHED or not sd_difference > 0:
+        return float("nan") if n >= MIN_MATCHED else 0.0
+    df = n - 1
+    ncp = abs(effect) / (sd_difference / math.sqrt(n))
+    critical = stats.t.ppf(1.0 - alpha / 2.0, df)
+    return float(stats.nct.sf(critical, df, ncp) + stats.nct.cdf(-critical, df, ncp))
+
+
+def seeds_for_power(effect: float, sd_difference: float, alpha: float = 0.05, power: float = 0.8,
+                    max_seeds: int = 1000) -> int | None:
+    """The fewest matched seeds at which paired_t_power reaches `power` (None: more than max_seeds)."""
+    for n in range(MIN_MATCHED, max_seeds + 1):
+        if paired_t_power(effect, sd_difference, n, alpha) >= power:
+            return n
+    return None
+
+
+def minimum_detectable_effect(sd_difference: float, n: int, alpha: float = 0.05, power: float = 0.8) -> float | None:
+    """The smallest true mean difference the paired t-test over n seeds finds with `power`,
+    for differences of standard deviation `sd_difference`; None below MIN_MATCHED seeds or
+    without a finite positive spread."""
+    from scipy.optimize import brentq
+
+    if n < MIN_MATCHED or not (math.isfinite(sd_difference) and sd_difference > 0):
+        return None
+    hi = sd_difference
+    while paired_t_power(hi, sd_difference, n, alpha) < power:
+        hi *= 2.0
+    return float(brentq(lambda e: paired_t_power(e, sd_difference, n, alpha) - power, 0.0, hi, xtol=1e-12 * hi))
