@@ -1,8 +1,9 @@
 # The paper's study: Table 1 (structured scene-graph supervision) and Table 2 (current-state
-# and temporal alignment ablation) of "relational grounding of latent world models", on the
+# and temporal alignment ablation) of "relational grounding of latent world models", and a
+# grounding table (raw against centred targets), on the
 # built-in synthetic traffic world with the `small` LAW preset, 3 seeds.
 #
-#   sweep run grid.yaml --dry-run     # the 39 runs (13 settings x 3 seeds) it would start
+#   sweep run grid.yaml --dry-run     # the 45 runs (15 settings x 3 seeds) it would start
 #   sweep run grid.yaml               # run them (a rerun skips finished work)
 #   sweep report --sweep paper-relational-grounding
 #
@@ -68,6 +69,21 @@ tables:
           - {lambda_sg: 0.1, lambda_temp: 0.1}
           - {lambda_sg: 0.25, lambda_temp: 0.25}
           - {lambda_sg: 0.5, lambda_temp: 0.5}
+
+  # Is the latent grounded? The same settings with the targets as the encoder gives them and
+  # centred (text.target_transform: center, fitted on the train split): the grounding report
+  # (grounding.csv) puts retrieval beside L_SG and its floor. Scene Graph at lambda_SG 0.1
+  # (Table 1) and Table 2's best published setting by L2 (0.5, 0.5); the untransformed rows
+  # are Table 2's runs, so the table adds 2 settings x 3 seeds = 6 runs.
+  grounding:
+    title: Grounding of the latent, raw and centred text targets
+    layout: horizons
+    set: {target: scene_graph}
+    include:
+      - {label: "SG 0.10", lambda_sg: 0.1}
+      - {label: "SG 0.10 centred", lambda_sg: 0.1, text.target_transform: center}
+      - {label: "SG 0.50 temp 0.50", lambda_sg: 0.5, lambda_temp: 0.5}
+      - {label: "SG 0.50 temp 0.50 centred", lambda_sg: 0.5, lambda_temp: 0.5, text.target_transform: center}
 
 # Optuna search over the loss weights (`sweep search grid.yaml`), sharing the results
 # database and warm-started from the grid's finished runs.

@@ -87,26 +87,30 @@ tables:
 # --------------------------------------------------------------------------------------------
 
 
-def test_paper_grid_is_13_settings_times_3_seeds() -> None:
+def test_paper_grid_is_15_settings_times_3_seeds() -> None:
     spec = load_grid(ROOT / "grid.yaml")
     runs = expand(spec)
     assert spec.paper == "seed-2026-relational-grounding"
     assert spec.seeds == (0, 1, 2)
     assert spec.baseline == "LAW"
-    assert [t.name for t in spec.tables] == ["table1", "table2"]
-    assert len(runs) == 39
-    assert len({r.id for r in runs}) == 39
-    assert Counter(r.seed for r in runs) == {0: 13, 1: 13, 2: 13}
+    assert [t.name for t in spec.tables] == ["table1", "table2", "grounding"]
+    # Tables 1 and 2 are 13 settings; the grounding table adds the two centred ones.
+    assert len(runs) == 45
+    assert len({r.id for r in runs}) == 45
+    assert Counter(r.seed for r in runs) == {0: 15, 1: 15, 2: 15}
+    centred = [r for r in runs if r.config["text"]["target_transform"] == "center"]
+    assert len(centred) == 6 and {(r.config["lambda_sg"], r.config["lambda_temp"]) for r in centred} == {(0.1, 0.0), (0.5, 0.5)}
     assert all(r.config["model"]["preset"] == "small" for r in runs)
     assert all(r.config["data"]["source"] == "synthetic" for r in runs)
 
     per_table = Counter(m.table for r in runs for m in r.memberships)
-    assert per_table == {"table1": 3 * 3, "table2": 12 * 3}
-    shared = [r for r in runs if len(r.memberships) == 2]
-    assert len(shared) == 2 * 3  # LAW = (0, 0); Scene Graph = (0.1, 0)
+    assert per_table == {"table1": 3 * 3, "table2": 12 * 3, "grounding": 4 * 3}
+    shared = [r for r in runs if len(r.memberships) >= 2]
+    assert len(shared) == 3 * 3  # LAW = (0, 0); Scene Graph = (0.1, 0); (0.5, 0.5) in table2 and grounding
     labels = {(r.seed, tuple(sorted(m.row_label for m in r.memberships))) for r in shared}
-    assert {lab for _, lab in labels} == {("LAW", "sg=0.00 temp=0.00"), ("Scene Graph", "sg=0.10 temp=0.00")}
-    assert Counter(r.target for r in runs) == {"none": 3, "caption": 3, "scene_graph": 33}
+    assert {lab for _, lab in labels} == {("LAW", "sg=0.00 temp=0.00"), ("SG 0.10", "Scene Graph", "sg=0.10 temp=0.00"),
+                                          ("SG 0.50 temp 0.50", "sg=0.50 temp=0.50")}
+    assert Counter(r.target for r in runs) == {"none": 3, "caption": 3, "scene_graph": 39}
 
     table2 = spec.table("table2")
     assert table2.groups == ("current-state", "temporal")
@@ -343,7 +347,7 @@ tables:
 def test_dry_run_lists_every_distinct_run_with_its_status() -> None:
     runs = expand(load_grid(ROOT / "grid.yaml"))
     plan = dry_run(runs, {runs[0].id: "completed"})
-    assert len(plan) == 39
+    assert len(plan) == 45
     assert plan[0]["status"] == "completed"
     assert {p["status"] for p in plan[1:]} == {"new"}
     first = plan[0]
@@ -359,6 +363,6 @@ def test_spec_to_dict_is_json() -> None:
     spec = load_grid(ROOT / "grid.yaml")
     d = json.loads(json.dumps(spec.to_dict()))
     assert d["name"] == spec.name
-    assert [t["name"] for t in d["tables"]] == ["table1", "table2"]
+    assert [t["name"] for t in d["tables"]] == ["table1", "table2", "grounding"]
     assert d["tables"][1]["rows"][6]["group"] == "temporal"
     assert len(spec.sha256) == 64
