@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 import warnings
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Literal
 
@@ -44,6 +44,7 @@ class PairedTest:
     p_value: float | None  # None: no test was made (see `reason`)
     alpha: float
     reason: str | None = None  # why there is no p-value, or a remark on a degenerate case
+    n_nonzero: int | None = None  # matched seeds whose difference is not zero (None: not computed)
 
     @property
     def tested(self) -> bool:
@@ -107,10 +108,56 @@ def paired_test(row: Mapping[int, float], baseline: Mapping[int, float], *,
     if not math.isfinite(p):
         return PairedTest(test, n, seeds, None, None, alpha, reason="the test is undefined for these values")
     reason = None
-    if test == "wilcoxon" and min_wilcoxon_p(n) >= alpha:
-        reason = (f"with {n} matched seeds the Wilcoxon test cannot reach p < {alpha:g} "
-                  f"(smallest possible p = {min_wilcoxon_p(n):.3g})")
-    return PairedTest(test, n, seeds, stat if math.isfinite(stat) else None, p, alpha, reason=reason)
+    # The signed-rank test drops zero differences (zero_method="wilcox"): what bounds its p is
+    # the number of nonzero ones, not of matched seeds.
+    nonzero = int(np.count_nonzero(d))
+    if test == "wilcoxon" and min_wilcoxon_p(nonzero) >= alpha:
+        reason = (f"with {nonzero} nonzero difference{'s' if nonzero != 1 else ''} the Wilcoxon test cannot reach "
+                  f"p < {alpha:g} (smallest possible p = {min_wilcoxon_p(nonzero):.3g})")
+    return PairedTest(test, n, seeds, stat if math.isfinite(stat) else None, p, alpha, reason=reason,
+                      n_nonzero=nonzero)
+
+
+Adjustment = Literal["holm", "bh", "none"]
+ADJUSTMENTS: tuple[str, ...] = ("holm", "bh", "none")
+ADJUSTMENT_DESCRIPTIONS: dict[str, str] = {
+    "holm": "Holm's step-down adjustment (family-wise error)",
+    "bh": "Benjamini-Hochberg adjustment (false discovery rate)",
+    "none": "no adjustment for multiple comparisons",
+}
+
+
+def check_adjustment(method: str) -> None:
+    if method not in ADJUSTMENTS:
+        raise InputError(f"p-value adjustment {method!r} is not known (adjustments: {', '.join(ADJUSTMENTS)})")
+
+
+def adjust_p_values(p_values: Sequence[float | None], method: str = "holm") -> list[float | None]:
+    """The family's p-values adjusted for multiple comparisons, in input order (None stays None).
+
+    "holm": p_(i) x (m - i + 1) for the i-th smallest, made monotone and capped at 1 (no
+    library in the environment has it, and it is four lines); "bh": scipy's
+    false_discovery_control; "none": as given. m counts the tests that were made.
+    """
+    check_adjustment(method)
+    index = [i for i, p in enumerate(p_values) if p is not None and math.isfinite(p)]
+    out: list[float | None] = [None] * len(p_values)
+    if not index:
+        return out
+    p = np.array([p_values[i] for i in index], dtype=float)
+    if method == "none":
+        adjusted = p
+    elif method == "bh":
+        adjusted = stats.false_discovery_control(p, method="bh")
+    else:
+        m = len(p)
+        order = np.argsort(p, kind="stable")
+        stepped = np.maximum.accumulate(p[order] * (m - np.arange(m)))
+        adjusted = np.empty(m)
+        adjusted[order] = np.minimum(stepped, 1.0)
+    for i, a in zip(index, adjusted):
+        out[i] = float(a)
+    return out
 
 
 def min_wilcoxon_p(n: int) -> float:

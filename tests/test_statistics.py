@@ -33,3 +33,41 @@ def test_minimum_detectable_effect_is_where_power_reaches_the_target():
     assert minimum_detectable_effect(0.4, 6) < mde  # more seeds see smaller effects
     assert minimum_detectable_effect(0.4, 1) is None
     assert minimum_detectable_effect(0.0, 5) is None
+
+
+def test_holm_adjustment_steps_down_and_stays_monotone():
+    from sweep.significance import adjust_p_values
+
+    p = [0.01, 0.04, 0.03, None, 0.005]
+    # m = 4 tests: sorted 0.005, 0.01, 0.03, 0.04 -> x4, x3, x2, x1 = 0.02, 0.03, 0.06, 0.04 -> monotone 0.06 for the last.
+    adjusted = adjust_p_values(p, "holm")
+    assert adjusted[3] is None
+    assert [adjusted[i] for i in (0, 1, 2, 4)] == pytest.approx([0.03, 0.06, 0.06, 0.02])
+    assert adjust_p_values([0.6, 0.7], "holm") == pytest.approx([1.0, 1.0])
+
+
+def test_bh_adjustment_and_none():
+    from sweep.significance import adjust_p_values
+
+    p = [0.01, 0.04, 0.03, 0.005]
+    # BH: sorted 0.005, 0.01, 0.03, 0.04 x m / rank = 0.02, 0.02, 0.04, 0.04 (monotone from the top).
+    assert adjust_p_values(p, "bh") == pytest.approx([0.02, 0.04, 0.04, 0.02])
+    assert adjust_p_values(p, "none") == pytest.approx(p)
+    assert adjust_p_values([None, None], "holm") == [None, None]
+    from model.errors import InputError
+
+    with pytest.raises(InputError, match="adjustment"):
+        adjust_p_values(p, "bonferonni")
+
+
+def test_wilcoxon_note_counts_nonzero_differences_not_matched_seeds():
+    from sweep.significance import paired_test
+
+    base = {s: 1.0 for s in range(6)}
+    row = {0: 1.0, 1: 1.0, 2: 1.0, 3: 1.5, 4: 1.7, 5: 1.9}  # 6 matched, 3 nonzero
+    res = paired_test(row, base, test="wilcoxon")
+    assert res.n == 6 and res.n_nonzero == 3
+    assert res.reason is not None and "3 nonzero differences" in res.reason
+    # Six nonzero differences can reach p < 0.05 (smallest p = 2 / 64): no such note.
+    row6 = {s: 1.0 + 0.1 * (s + 1) for s in range(6)}
+    assert paired_test(row6, base, test="wilcoxon").reason is None
