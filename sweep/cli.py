@@ -6,6 +6,10 @@
     sweep report [GRID | --sweep NAME] [--db URL] [--out DIR] [--latex] [--markdown] [--csv] [--no-figures]
     sweep search GRID [--trials N] [--parallel P] [--confirm K] [--db URL] [--jobs N] [--json]
 
+`status` and `report` read the sweep named by GRID or --sweep NAME; with neither, ./grid.yaml
+where it exists, else the database's only sweep; else `status` lists the sweeps and `report`
+names them and exits 2.
+
 The results database is --db, else $SGSWEEP_DB, else sqlite:///<results-dir>/results.db
 (`results/results.db` by default). Exit status: 0 done, 1 a run failed or is unfinished,
 2 bad input (the grid is validated before the database is opened, so a bad grid leaves the
@@ -17,6 +21,7 @@ from __future__ import annotations
 import json
 import os
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any, Optional
 
@@ -209,36 +214,90 @@ def _dry_run(spec: Any, runs: list, url: str, json_out: bool) -> None:
     console.print(f"{todo} of {len(rows)} runs would be trained")
 
 
-def _sweep_name(grid: Path | None, sweep: str | None) -> tuple[str, Any]:
+GRID_HERE = Path("grid.yaml")
+
+
+@dataclass
+class SweepChoice:
+    """The sweep a read-only command is about: `name` (and the grid's `spec` when one was read),
+    or, when none could be chosen, `name` None and `overview`, every sweep in the database."""
+
+    name: str | None
+    spec: Any = None
+    overview: list[dict[str, Any]] | None = None
+
+
+def choose_sweep(grid: Path | None, sweep: str | None, db_url: str) -> tuple[SweepChoice, Any]:
+    """The one rule of every read-only command that takes GRID or --sweep: GRID, else --sweep
+    NAME, else ./grid.yaml where it exists, else the database's only sweep. Returns the choice
+    and the opened database; a missing database, or both GRID and --sweep, is an InputError."""
     if grid is not None and sweep is not None:
         raise InputError("give a GRID file or --sweep NAME, not both")
+    if grid is None and sweep is None and GRID_HERE.is_file():
+        grid = GRID_HERE
+    spec = None
     if grid is not None:
         from sweep.grid import load_grid
 
-        spec = load_grid(grid)
-        return spec.name, spec
+        spec = load_grid(grid)  # before the database: a bad grid is reported as such
+    database = open_db(db_url, create=False)
+    if spec is not None:
+        return SweepChoice(spec.name, spec), database
     if sweep is not None:
-        return sweep, None
-    raise InputError("which sweep? give its GRID file or --sweep NAME")
+        return SweepChoice(sweep), database
+    overview = database.sweep_overview()
+    if len(overview) == 1:
+        return SweepChoice(overview[0]["name"]), database
+    if not overview:
+        raise InputError(f"the results database {db_url} holds no sweep yet (`sweep run GRID` adds one)")
+    return SweepChoice(None, overview=overview), database
+
+
+def _which_sweep(overview: list[dict[str, Any]]) -> str:
+    names = ", ".join(o["name"] for o in overview)
+    return (f"which sweep? no ./grid.yaml here and the database holds {len(overview)}: {names}; "
+            "give its GRID file or --sweep NAME")
+
+
+def _render_overview(overview: list[dict[str, Any]], console: Console) -> None:
+    from rich.table import Table
+
+    tbl = Table(title=f"{len(overview)} sweeps in the database (`sweep status --sweep NAME` shows one)",
+                title_justify="left")
+    for col in ("sweep", "completed", "running", "failed", "last activity (UTC)"):
+        tbl.add_column(col, no_wrap=True)
+    for o in overview:
+        tbl.add_row(o["name"], f"{o['completed']}/{o['runs']}", str(o["running"]), str(o["failed"]),
+                    o["last_activity"].strftime("%Y-%m-%d %H:%M:%S"))
+    console.print(tbl)
 
 
 @app.command()
 def status(
-    grid: Annotated[Optional[Path], typer.Argument(help="the grid YAML file (or use --sweep)")] = None,
+    grid: Annotated[Optional[Path], typer.Argument(help="the grid YAML file (default: ./grid.yaml, else "
+                                                   "the database's only sweep; or use --sweep)")] = None,
     sweep: Annotated[Optional[str], typer.Option("--sweep", help="the sweep's name in the database")] = None,
     db: Annotated[Optional[str], typer.Option("--db", help="results database URL")] = None,
     json_out: Annotated[bool, typer.Option("--json", help="machine-readable output")] = False,
     results_dir: Annotated[Path, typer.Option("--results-dir", help="where the default database lives")] = DEFAULT_RESULTS_DIR,
 ) -> None:
-    """Coverage of each table (rows x seeds), running runs, stale and failed runs."""
+    """Coverage of each table (rows x seeds), running runs, stale and failed runs; with no
+    sweep to choose, one line per sweep in the database."""
     from sweep.executor import DEFAULT_STALE_AFTER_S
     from sweep.status import compute_status, render_status
 
     try:
-        name, spec = _sweep_name(grid, sweep)
-        database = open_db(resolve_db_url(db, results_dir), create=False)
+        choice, database = choose_sweep(grid, sweep, resolve_db_url(db, results_dir))
     except InputError as exc:
         raise fail(str(exc)) from None
+    if choice.name is None:
+        if json_out:
+            print(json.dumps({"sweeps": [{**o, "last_activity": o["last_activity"].isoformat()}
+                                         for o in choice.overview]}, indent=2))
+        else:
+            _render_overview(choice.overview, Console(highlight=False))
+        return
+    name, spec = choice.name, choice.spec
     st = compute_status(
         database, name,
         stale_after_s=spec.executor.stale_after_s if spec else DEFAULT_STALE_AFTER_S,
@@ -255,7 +314,8 @@ def status(
 
 @app.command()
 def report(
-    grid: Annotated[Optional[Path], typer.Argument(help="the grid YAML file (or use --sweep)")] = None,
+    grid: Annotated[Optional[Path], typer.Argument(help="the grid YAML file (default: ./grid.yaml, else "
+                                                   "the database's only sweep; or use --sweep)")] = None,
     sweep: Annotated[Optional[str], typer.Option("--sweep", help="the sweep's name in the database")] = None,
     db: Annotated[Optional[str], typer.Option("--db", help="results database URL")] = None,
     out: Annotated[Path, typer.Option("--out", help="the files go to OUT/<sweep>/")] = Path("report"),
@@ -273,11 +333,12 @@ def report(
         "latex", "markdown", "csv")
     console = Console(highlight=False)
     try:
-        name, _ = _sweep_name(grid, sweep)
-        database = open_db(resolve_db_url(db, results_dir), create=False)
+        choice, database = choose_sweep(grid, sweep, resolve_db_url(db, results_dir))
+        if choice.name is None:
+            raise InputError(_which_sweep(choice.overview))
         from sweep.report import write_report
 
-        paths = write_report(database, name, out, formats=formats, figures=figures, test=test, alpha=alpha,
+        paths = write_report(database, choice.name, out, formats=formats, figures=figures, test=test, alpha=alpha,
                              console=console, quiet=quiet)
     except InputError as exc:
         raise fail(str(exc)) from None

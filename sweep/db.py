@@ -37,6 +37,7 @@ from sqlalchemy import (
     MetaData,
     String,
     Text,
+    case,
     cast,
     create_engine,
     delete,
@@ -643,6 +644,29 @@ class ResultsDB:
     def sweeps(self) -> pd.DataFrame:
         with self._read() as conn:
             return pd.read_sql(select(Sweep.__table__).order_by(Sweep.name), conn)
+
+    def sweep_overview(self) -> list[dict[str, Any]]:
+        """One line per sweep: its distinct runs, how many are completed, running and failed,
+        and its last activity (the latest of its registration and its runs' starts,
+        heartbeats and ends), by name."""
+        def count(status: str) -> Any:
+            return func.count(func.distinct(case((Run.status == status, Run.id))))
+
+        touched = func.max(func.coalesce(Run.finished_at, Run.heartbeat_at, Run.started_at, Run.created_at))
+        q = (
+            select(Sweep.name, Sweep.updated_at, func.count(func.distinct(Run.id)), count(RunStatus.COMPLETED),
+                   count(RunStatus.RUNNING), count(RunStatus.FAILED), touched)
+            .select_from(Sweep)
+            .outerjoin(Membership, Membership.sweep == Sweep.name)
+            .outerjoin(Run, Run.id == Membership.run_id)
+            .group_by(Sweep.name, Sweep.updated_at)
+            .order_by(Sweep.name)
+        )
+        with self._read() as conn:
+            rows = conn.execute(q).all()
+        return [{"name": name, "runs": total, "completed": done, "running": running, "failed": failed,
+                 "last_activity": max(t for t in (updated, last) if t is not None)}
+                for name, updated, total, done, running, failed, last in rows]
 
     def memberships(self, sweep: str) -> pd.DataFrame:
         """The sweep's (table_name, row_label, row_index, row_group, run_id) rows, with each run's

@@ -144,12 +144,117 @@ def test_db_from_environment(existing_db: Path, tmp_path: Path):
     assert {r["status"] for r in json.loads(res.stdout)} == {"pending"}
 
 
-def test_status_requires_a_sweep_and_a_database(tmp_path: Path):
-    res = _invoke(["status", "--db", f"sqlite:///{tmp_path / 'none.db'}", "--sweep", "smoke"])
-    assert res.exit_code == 2 and "no results database" in res.output
+def test_status_requires_a_database(tmp_path: Path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    for args in (["--sweep", "smoke"], []):
+        res = _invoke(["status", "--db", f"sqlite:///{tmp_path / 'none.db'}", *args])
+        assert res.exit_code == 2 and "no results database" in res.output
     assert not (tmp_path / "none.db").exists()
-    res = _invoke(["status", "--db", f"sqlite:///{tmp_path / 'none.db'}"])
-    assert res.exit_code == 2 and "GRID" in res.output
+
+
+# ----------------------------------------------------------------------------- which sweep
+# `status` and `report` with neither GRID nor --sweep: ./grid.yaml, else the only sweep in the
+# database, else `status` lists the sweeps and `report` names them and exits 2.
+
+
+def _register(url: str, grid_text: str) -> None:
+    from sweep.db import ResultsDB
+    from sweep.grid import expand, load_grid_text
+
+    db = ResultsDB(url)
+    spec = load_grid_text(grid_text, "grid.yaml")
+    db.register_sweep(spec, expand(spec))
+    db.close()
+
+
+def _renamed_smoke(name: str) -> str:
+    """The smoke grid under another name and other seeds: other runs."""
+    text = SMOKE.read_text().replace("name: smoke\n", f"name: {name}\n")
+    return text.replace("seeds: {count: 2}\n", "seeds: [5, 6]\n")
+
+
+def test_bare_status_and_report_read_grid_yaml_in_the_working_folder(existing_db: Path, tmp_path: Path,
+                                                                       monkeypatch):
+    url = f"sqlite:///{existing_db}"
+    _register(url, _renamed_smoke("other"))  # two sweeps: only ./grid.yaml can say which
+    here = tmp_path / "here"
+    here.mkdir()
+    (here / "grid.yaml").write_text(_renamed_smoke("other"))
+    monkeypatch.chdir(here)
+    st = json.loads(_invoke(["status", "--db", url, "--json"]).stdout)
+    assert st["sweep"] == "other" and st["runs_total"] == 8
+    res = _invoke(["report", "--db", url, "--latex", "--no-figures", "--quiet", "--out", str(tmp_path / "rep")])
+    assert res.exit_code == 0, res.output
+    assert (tmp_path / "rep" / "other" / "tables.tex").is_file() and not (tmp_path / "rep" / "smoke").exists()
+    # A ./grid.yaml that does not parse is reported as the grid it is, not silently skipped.
+    (here / "grid.yaml").write_text("name: [\n")
+    res = _invoke(["status", "--db", url])
+    assert res.exit_code == 2 and "grid.yaml" in res.output
+
+
+def test_bare_status_and_report_take_the_only_sweep(existing_db: Path, tmp_path: Path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # no grid.yaml here
+    url = f"sqlite:///{existing_db}"
+    st = json.loads(_invoke(["status", "--db", url, "--json"]).stdout)
+    assert st["sweep"] == "smoke" and st["runs_total"] == 8
+    res = _invoke(["report", "--db", url, "--latex", "--no-figures", "--quiet", "--out", str(tmp_path / "rep")])
+    assert res.exit_code == 0, res.output
+    assert sorted(p.name for p in (tmp_path / "rep" / "smoke").iterdir()) == ["smoke.tex", "tables.tex"]
+
+
+def test_bare_status_lists_the_sweeps_and_report_names_them(existing_db: Path, tmp_path: Path, monkeypatch):
+    from sweep.db import ResultsDB
+
+    monkeypatch.chdir(tmp_path)
+    url = f"sqlite:///{existing_db}"
+    _register(url, _renamed_smoke("other"))
+    db = ResultsDB(url)
+    ids = list(db.runs("other")["id"])
+    for rid in ids[:3]:
+        assert db.claim(rid, host="h", pid=1, device="cpu")
+    db.finish(ids[0], "completed", train_seconds=1.0)
+    db.finish(ids[1], "failed", error="ValueError: x")
+    db.close()
+
+    res = _invoke(["status", "--db", url, "--json"])
+    assert res.exit_code == 0, res.output
+    listed = {s["name"]: s for s in json.loads(res.stdout)["sweeps"]}
+    assert list(listed) == ["other", "smoke"]
+    assert {k: listed["other"][k] for k in ("runs", "completed", "running", "failed")} == {
+        "runs": 8, "completed": 1, "running": 1, "failed": 1}
+    assert {k: listed["smoke"][k] for k in ("runs", "completed", "running", "failed")} == {
+        "runs": 8, "completed": 0, "running": 0, "failed": 0}
+    assert listed["other"]["last_activity"] >= listed["smoke"]["last_activity"]
+    human = _invoke(["status", "--db", url], env={"COLUMNS": "200"})
+    assert human.exit_code == 0
+    cells = [ln.replace("│", " ").split() for ln in human.output.splitlines()]
+    lines = {c[0]: c[1:4] for c in cells if c[:1] in (["other"], ["smoke"])}
+    assert lines == {"other": ["1/8", "1", "1"], "smoke": ["0/8", "0", "0"]}
+
+    res = _invoke(["report", "--db", url, "--out", str(tmp_path / "rep")])
+    assert res.exit_code == 2 and "which sweep?" in res.output and "other, smoke" in res.output
+    assert not (tmp_path / "rep").exists()
+
+
+def test_report_and_status_on_an_empty_or_missing_database_exit_2_and_write_nothing(tmp_path: Path,
+                                                                                     monkeypatch):
+    from sweep.db import ResultsDB
+
+    monkeypatch.chdir(tmp_path)
+    empty = tmp_path / "empty.db"
+    ResultsDB(f"sqlite:///{empty}").close()
+    before = _sha(empty)
+    missing = tmp_path / "missing" / "results.db"
+    for url, says in ((f"sqlite:///{empty}", "holds no sweep"), (f"sqlite:///{missing}", "no results database")):
+        for cmd in (["report", "--out", str(tmp_path / "rep")], ["status"], ["status", "--json"]):
+            res = _invoke([*cmd, "--db", url])
+            assert res.exit_code == 2 and says in res.output and "Traceback" not in res.output, (cmd, res.output)
+        res = _invoke(["report", "--sweep", "smoke", "--db", url, "--out", str(tmp_path / "rep")])
+        assert res.exit_code == 2 and ("no sweep named 'smoke'" if url.endswith("empty.db") else says) in res.output
+    assert not (tmp_path / "rep").exists() and not missing.parent.exists()
+    assert _sha(empty) == before  # read only: the file unchanged and nothing in its WAL
+    wal = empty.with_name(empty.name + "-wal")
+    assert not wal.exists() or wal.stat().st_size == 0
 
 
 def test_status_coverage_running_stale_and_failed(existing_db: Path):
