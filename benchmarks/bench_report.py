@@ -26,8 +26,8 @@ from machine_info import cpu_model  # noqa: E402
 
 from sweep.db import ResultsDB  # noqa: E402
 from sweep.grid import expand, load_grid, load_grid_text  # noqa: E402
-from sweep.report import write_report  # noqa: E402
-from sweep.report_tables import report_tables  # noqa: E402
+from sweep.report.writer import write_report  # noqa: E402
+from sweep.report.tables import report_tables  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 METRICS = [f"{n}_{h}" for n in ("l2", "collision") for h in ("1s", "2s", "3s", "avg")] + ["loss", "loss_sg"]

@@ -180,7 +180,7 @@ def main() -> int:
 
     configs = work / "configs.json"
     configs.write_text(json.dumps([r.config for r in expand(load_grid(args.grid))]))
-    prep_cmd = [py, "-m", "sweep.worker", "prepare", "--configs", str(configs), "--results-dir", str(results),
+    prep_cmd = [py, "-m", "sweep.execution.worker", "prepare", "--configs", str(configs), "--results-dir", str(results),
                 "--no-progress"]
     prepare_proc_s = timed(prep_cmd, repeat=args.repeat, env=env)
     print()

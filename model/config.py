@@ -14,6 +14,7 @@ from dataclasses import dataclass, field, fields
 from typing import Any, Literal, get_args, get_type_hints
 
 from model.errors import InputError
+from model.scene_graph.config import SceneGraphConfig, validate_config
 
 TargetType = Literal["none", "scene_graph", "caption"]
 
@@ -34,63 +35,6 @@ class DataConfig:
     image_height: int = 64
     # Keyframes between the current frame and the world model's target frame (LAW: 3 = 1.5 s).
     target_horizon: int = 3
-
-
-@dataclass
-class SceneGraphConfig:
-    """The actor-only scene graph (model/scene_graph; reference/scene_graphs.md).
-
-    Distances are measured as `distance_metric` says: "clearance" (default) is the gap between
-    the actor's box and the ego footprint (0 when they overlap), so a long truck beside the ego
-    counts as close; "centre" is the distance between the box centre and the footprint centre.
-    """
-
-    # Nodes: the nearest `max_actors` within `max_range_m` (ties broken by centre distance,
-    # then class and instance token).
-    max_actors: int = 20
-    max_range_m: float = 50.0
-    # Direction and lateral relations only for actors at most this far away.
-    direction_range_m: float = 25.0
-    # Upper edges of the proximity bins (reference vocabularies, metres); an actor at or beyond
-    # the last edge gets no proximity relation.
-    proximity_bins_m: tuple[float, ...] = (2.0, 4.0, 7.0, 10.0, 16.0, 25.0)
-    proximity_names: tuple[str, ...] = (
-        "safety_hazard",
-        "near_collision",
-        "super_near",
-        "very_near",
-        "near",
-        "visible",
-    )
-    include_static_objects: bool = False  # barriers and traffic cones as nodes
-    # |actor yaw - ego yaw| <= heading_same_deg: same direction; >= heading_oncoming_deg:
-    # oncoming; in between: crossing.
-    heading_same_deg: float = 30.0
-    heading_oncoming_deg: float = 150.0
-    # Speed at or above which an actor without a motion attribute counts as moving.
-    moving_speed_mps: float = 0.5
-    distance_metric: Literal["clearance", "centre"] = "clearance"
-    # Ego footprint, as the collision metric draws it (reference/metrics.md): 4.084 m x 1.85 m,
-    # centred 0.5 m ahead of the ego origin. Bearings are measured from its centre.
-    ego_length_m: float = 4.084
-    ego_width_m: float = 1.85
-    ego_footprint_offset_x_m: float = 0.5
-    # Bearing of the actor's centre off the ego's forward axis, in degrees: up to
-    # direction_front_deg in_direct_front_of, then up to direction_side_deg in_side_front_of,
-    # up to direction_rear_deg at_side_rear_of, beyond that at_direct_rear_of.
-    direction_front_deg: float = 45.0
-    direction_side_deg: float = 90.0
-    direction_rear_deg: float = 135.0
-    # to_left_of / to_right_of by the sign of the bearing, except for actors whose centre lies
-    # within this lateral distance of the ego's centre line (they are in line with the ego).
-    lateral_deadband_m: float = 1.0
-    # Names of the nuScenes visibility levels 1..4 (0-40, 40-60, 60-80, 80-100 % visible).
-    visibility_names: tuple[str, ...] = (
-        "barely_visible",
-        "partly_visible",
-        "mostly_visible",
-        "fully_visible",
-    )
 
 
 @dataclass
@@ -178,9 +122,6 @@ class RunConfig:
             raise InputError(f"text.whiten_epsilon: must be > 0, got {self.text.whiten_epsilon}")
         if self.data.source == "nuscenes" and not self.data.dataroot:
             raise InputError("data.dataroot is required when data.source is 'nuscenes'")
-        # Imported here: the scene-graph package imports this module for SceneGraphConfig.
-        from model.scene_graph import validate_config
-
         validate_config(self.scene_graph)
         return self
 

@@ -128,7 +128,8 @@ def run(
                                         "(fast; Linux) or 'exec' a new interpreter per run")] = "fork",
 ) -> None:
     """Train every run of GRID that is not finished yet (a rerun continues where it stopped)."""
-    from sweep.executor import PlannedRun, SweepScheduler, SweepSettings
+    from sweep.execution.protocol import heartbeat_for
+    from sweep.execution.scheduler import PlannedRun, SweepScheduler, SweepSettings
     from sweep.live import make_reporter
 
     try:
@@ -158,7 +159,7 @@ def run(
         runs_per_gpu=ex.runs_per_gpu,
         stale_after_s=ex.stale_after_s,
         max_attempts=ex.max_attempts,
-        heartbeat_s=min(5.0, max(0.5, ex.stale_after_s / 10)),
+        heartbeat_s=heartbeat_for(ex.stale_after_s),
         retry_failed=retry_failed,
         retry_diverged=retry_diverged,
         progress=not quiet and not json_out and sys.stderr.isatty(),
@@ -283,7 +284,7 @@ def status(
 ) -> None:
     """Coverage of each table (rows x seeds), running runs, stale and failed runs; with no
     sweep to choose, one line per sweep in the database."""
-    from sweep.executor import DEFAULT_STALE_AFTER_S
+    from sweep.execution.protocol import DEFAULT_STALE_AFTER_S
     from sweep.status import compute_status, render_status
 
     try:
@@ -336,7 +337,7 @@ def report(
         choice, database = choose_sweep(grid, sweep, resolve_db_url(db, results_dir))
         if choice.name is None:
             raise InputError(_which_sweep(choice.overview))
-        from sweep.report import write_report
+        from sweep.report.writer import write_report
 
         paths = write_report(database, choice.name, out, formats=formats, figures=figures, test=test, alpha=alpha,
                              console=console, quiet=quiet)
@@ -362,9 +363,11 @@ def search(
     """Optuna search over the alignment weights of GRID's `search:` block; every trial is a run."""
     import optuna
 
-    from sweep.executor import SweepSettings
+    from sweep.execution.protocol import heartbeat_for
+    from sweep.execution.scheduler import SweepSettings
     from sweep.live import make_reporter
-    from sweep.search import Search, describe_trials, optuna_storage, print_summary
+    from sweep.search.runner import Search, describe_trials, print_summary
+    from sweep.search.study import optuna_storage
 
     try:
         if launch not in ("fork", "exec"):
@@ -387,7 +390,7 @@ def search(
     settings = SweepSettings(
         results_dir=results_dir.resolve(), db_url=url, jobs=jobs if jobs is not None else ex.jobs,
         runs_per_gpu=ex.runs_per_gpu, stale_after_s=ex.stale_after_s, max_attempts=ex.max_attempts,
-        heartbeat_s=min(5.0, max(0.5, ex.stale_after_s / 10)),
+        heartbeat_s=heartbeat_for(ex.stale_after_s),
         progress=not quiet and not json_out and sys.stderr.isatty(), launch=launch,
     )
     console = Console(stderr=json_out, highlight=False)

@@ -21,7 +21,6 @@ import math
 import subprocess
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
-from enum import StrEnum
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -53,6 +52,7 @@ from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
 from sqlalchemy.pool import StaticPool
 
 from sweep.grid import canonical_json
+from sweep.states import CLAIMABLE, FINISH_STATUSES, RUN_STATUSES, RunStatus
 
 if TYPE_CHECKING:
     from sweep.grid import RunSpec, SweepSpec
@@ -68,23 +68,6 @@ MIGRATIONS_DIR = Path(__file__).resolve().parent / "migrations"
 VERSION_TABLE = "sgsweep_alembic_version"
 LEGACY_VERSION_TABLE = "alembic_version"  # where databases made before the rename hold ours
 _CHUNK = 500  # ids per IN (...) list, far below every backend's parameter limit
-
-
-class RunStatus(StrEnum):
-    PENDING = "pending"
-    RUNNING = "running"
-    COMPLETED = "completed"
-    FAILED = "failed"
-    DIVERGED = "diverged"
-    CANCELLED = "cancelled"
-    PRUNED = "pruned"
-
-
-RUN_STATUSES: tuple[str, ...] = tuple(s.value for s in RunStatus)
-CLAIMABLE: tuple[str, ...] = (RunStatus.PENDING, RunStatus.CANCELLED)
-# What finish() may set: the end states, and cancelled (claimable again, attempts kept).
-FINISH_STATUSES: tuple[str, ...] = (
-    RunStatus.COMPLETED, RunStatus.FAILED, RunStatus.DIVERGED, RunStatus.CANCELLED, RunStatus.PRUNED)
 
 
 # --------------------------------------------------------------------------------------------

@@ -41,6 +41,7 @@ from pydantic_core import PydanticCustomError
 from model.config import RunConfig
 from model.data.cache import data_format_versions
 from model.errors import InputError
+from sweep.execution.protocol import DEFAULT_MAX_ATTEMPTS, DEFAULT_RUNS_PER_GPU, DEFAULT_STALE_AFTER_S
 
 # Sections of the grid file handed to RunConfig as they are.
 CONFIG_SECTIONS: tuple[str, ...] = ("data", "scene_graph", "text", "model", "train")
@@ -303,9 +304,9 @@ SeedsField = Annotated[
 
 class _Executor(_Schema):
     jobs: Annotated[int, Field(ge=1, le=4096)] | None = None
-    runs_per_gpu: Annotated[int, Field(ge=1, le=64)] = 1
-    stale_after_s: Annotated[float, Field(gt=0, allow_inf_nan=False)] = 300.0
-    max_attempts: Annotated[int, Field(ge=1, le=100)] = 3
+    runs_per_gpu: Annotated[int, Field(ge=1, le=64)] = DEFAULT_RUNS_PER_GPU
+    stale_after_s: Annotated[float, Field(gt=0, allow_inf_nan=False)] = DEFAULT_STALE_AFTER_S
+    max_attempts: Annotated[int, Field(ge=1, le=100)] = DEFAULT_MAX_ATTEMPTS
 
 
 class _Row(_Schema):

@@ -15,7 +15,9 @@ from rich.console import Console
 from rich.live import Live
 from rich.text import Text
 
-from sweep.executor import PlannedRun, RunRow, Slot, describe_exit, last_line
+from sweep.execution.scheduler import PlannedRun, describe_exit
+from sweep.execution.slots import Slot
+from sweep.rows import RunRow, last_line
 from sweep.status import build_status, format_duration, status_renderable, summary_text
 
 

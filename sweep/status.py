@@ -15,17 +15,10 @@ from rich.console import Console, Group
 from rich.table import Table
 from rich.text import Text
 
-from sweep.executor import (
-    CLAIMABLE_STATUSES,
-    DEFAULT_STALE_AFTER_S,
-    RunRow,
-    age_s,
-    last_line,
-    read_runs,
-    timestamp_s,
-)
+from sweep.execution.protocol import DEFAULT_STALE_AFTER_S
+from sweep.rows import RunRow, age_s, last_line, read_runs, timestamp_s
+from sweep.states import CLAIMABLE, DISPLAY_ORDER
 
-STATUS_ORDER = ("completed", "running", "pending", "cancelled", "failed", "diverged", "pruned")
 # Symbol and colour per state in the coverage matrix.
 CELL_STYLE: dict[str, tuple[str, str]] = {
     "completed": ("✓", "green"),
@@ -257,7 +250,7 @@ def build_status(
         for name, t in tables.items() if t["rows"]
     ]
 
-    counts = {s: 0 for s in STATUS_ORDER}
+    counts = {s: 0 for s in DISPLAY_ORDER}
     for row in rows.values():
         counts[row.status] = counts.get(row.status, 0) + 1
 
@@ -289,7 +282,7 @@ def build_status(
 
     done_times = [r.train_seconds for r in rows.values() if r.status == "completed" and r.train_seconds]
     mean_s = statistics.fmean(done_times) if done_times else None
-    queued = sum(1 for r in rows.values() if r.status in CLAIMABLE_STATUSES)
+    queued = sum(1 for r in rows.values() if r.status in CLAIMABLE)
     n_slots = slots or max(1, len(running))
     eta = None
     if queued or running:

@@ -17,19 +17,17 @@ from pathlib import Path
 import pytest
 
 from model.errors import InputError
-from sweep.executor import (
-    EXIT_CANCELLED,
-    PlannedRun,
+from sweep.execution import slots as slots_module
+from sweep.execution.launchers import fork_available, signal_group, spawn
+from sweep.execution.protocol import EXIT_CANCELLED
+from sweep.execution.scheduler import PlannedRun, SweepScheduler, SweepSettings, describe_exit
+from sweep.execution.slots import (
     Slot,
-    SweepScheduler,
-    SweepSettings,
-    describe_exit,
+    available_cpus,
     detect_gpus,
     parse_nvidia_smi_list,
     parse_visible_devices,
     plan_slots,
-    signal_group,
-    spawn,
     thread_env,
 )
 from sweep.status import estimate_eta_s, run_fraction
@@ -73,15 +71,13 @@ def test_detect_gpus_uses_nvidia_smi_without_importing_torch(tmp_path):
 
 
 def test_detect_gpus_without_nvidia_smi_asks_torch_in_a_subprocess_only_with_a_driver(tmp_path, monkeypatch):
-    import sweep.executor as ex
-
     env = {"PATH": str(tmp_path), "HOME": os.environ.get("HOME", "/tmp")}
     before = set(sys.modules)
-    monkeypatch.setattr(ex, "_gpu_driver_present", lambda: False)
+    monkeypatch.setattr(slots_module, "_gpu_driver_present", lambda: False)
     t0 = time.perf_counter()
     assert detect_gpus(env) == []
     assert time.perf_counter() - t0 < 0.5  # no torch import to find out
-    monkeypatch.setattr(ex, "_gpu_driver_present", lambda: True)
+    monkeypatch.setattr(slots_module, "_gpu_driver_present", lambda: True)
     truth = subprocess.run([sys.executable, "-c", "import torch; print(torch.cuda.device_count())"],
                            capture_output=True, text=True, check=True, env=env).stdout.split()[-1]
     assert detect_gpus(env) == [str(i) for i in range(int(truth))]  # torch, asked in a child process
@@ -201,7 +197,7 @@ def test_run_fraction():
 
 
 # ----------------------------------------------------------------------------- the scheduler
-# Fake workers: the scheduler's argv hook starts this script instead of `sweep.worker`. It
+# Fake workers: the scheduler's argv hook starts this script instead of `sweep.execution.worker`. It
 # records in the real results database what a worker would (heartbeats, one evaluation per
 # "epoch", the outcome) and appends one line per event to a shared events file, so that a test
 # can count how often each run was started and what environment it got.
@@ -332,7 +328,7 @@ class FakeSweep:
         return [e for e in out if kind is None or e["kind"] == kind]
 
     def rows(self) -> dict:
-        from sweep.executor import read_runs
+        from sweep.rows import read_runs
 
         return read_runs(self.db, self.spec.name)
 
@@ -364,7 +360,7 @@ def test_scheduler_runs_every_run_once_within_its_slots(tmp_path):
     starts = fs.events("start")
     assert sorted(e["run"] for e in starts) == sorted(fs.ids)  # each run started exactly once
     assert all(r.attempts == 1 for r in fs.rows().values())
-    assert {e["omp"] for e in starts} == {str(max(1, __import__("sweep.executor").executor.available_cpus() // 2))}
+    assert {e["omp"] for e in starts} == {str(max(1, available_cpus() // 2))}
     assert {e["cuda"] for e in starts} == {""}
     ends = {e["run"]: e["t"] for e in fs.events("end")}
     assert _max_overlap([(e["t"], ends[e["run"]]) for e in starts]) <= 2
@@ -493,9 +489,9 @@ def test_stale_run_of_a_dead_host_is_requeued_and_finished(tmp_path):
 # ----------------------------------------------------------------------------- the fork launcher
 
 
-@pytest.mark.skipif(not __import__("sweep.executor").executor.fork_available(), reason="needs Linux forkserver")
+@pytest.mark.skipif(not fork_available(), reason="needs Linux forkserver")
 def test_fork_launcher_gives_each_worker_its_session_log_environment_and_exit_status(tmp_path):
-    from sweep.executor import ForkLauncher
+    from sweep.execution.launchers import ForkLauncher
 
     fifo = tmp_path / "configs.fifo"
     os.mkfifo(fifo)  # opening it blocks: a worker that waits until it is signalled

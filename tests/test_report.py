@@ -21,11 +21,11 @@ from model.errors import InputError
 from model.metrics import METRIC_KEYS
 from sweep.db import ResultsDB
 from sweep.grid import Membership, expand, load_grid, load_grid_text
-from sweep.report import render_summary, safe_name, sweep_folder, write_report
-from sweep.report_latex import latex_escape
-from sweep.report_paper import load_paper_values, parse_paper_values
-from sweep.report_tables import report_tables
-from sweep.significance import paired_test
+from sweep.report.writer import render_summary, safe_name, sweep_folder, write_report
+from sweep.report.latex import latex_escape
+from sweep.report.paper import load_paper_values, parse_paper_values
+from sweep.report.tables import report_tables
+from sweep.report.significance import paired_test
 
 ROOT = Path(__file__).resolve().parents[1]
 

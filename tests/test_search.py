@@ -26,19 +26,11 @@ from sqlalchemy import create_engine, inspect
 from model.errors import InputError
 from sweep.db import VERSION_TABLE, ResultsDB
 from sweep.grid import SearchRange, expand, load_grid, load_grid_text
-from sweep.search import (
-    CONFIRM_TABLE,
-    STUDY_ATTR,
-    Setting,
-    TrialPruning,
-    best_settings,
-    open_study,
-    optuna_storage,
-    params_for,
-    setting_from_params,
-    setting_runs,
-    warm_start,
-)
+from sweep.search.pruning import TrialPruning
+from sweep.search.runner import CONFIRM_TABLE, best_settings
+from sweep.search.space import Setting, params_for, setting_from_params, setting_runs
+from sweep.search.study import STUDY_ATTR, open_study, optuna_storage
+from sweep.search.warm_start import warm_start
 
 ROOT = Path(__file__).resolve().parents[1]
 SMOKE = ROOT / "examples" / "smoke.yaml"
@@ -267,9 +259,9 @@ def test_a_finished_trial_frees_its_slot_for_the_next_while_others_train(tmp_pat
 
     from rich.console import Console
 
-    from sweep.executor import SweepSettings
+    from sweep.execution.scheduler import SweepSettings
     from sweep.live import PlainReporter
-    from sweep.search import Search
+    from sweep.search.runner import Search
 
     search = {"targets": ["scene_graph"], "lambda_sg": {"low": 0.05, "high": 3.0}, "objective": "l2",
               "sampler": "random", "n_trials": 4, "n_parallel": 2, "seeds": [0], "warm_start": False}
@@ -405,12 +397,12 @@ def test_search_warm_started_from_the_finished_smoke_grid(shared: Path, tmp_path
                      "ORDER BY row_index", CONFIRM_TABLE)
     assert rows[0][0] == "LAW" and rows[0][1] == 0
     assert len({r[0] for r in rows}) in (2, 3)  # the baseline and up to two settings (one may be the baseline)
-    from sweep.report_tables import report_tables
+    from sweep.report.tables import report_tables
 
     tables = {t.name: t for t in report_tables(ResultsDB(env.url), "smoke")}
     assert CONFIRM_TABLE in tables and "LAW" in list(tables[CONFIRM_TABLE].rows.index)
 
-    from sweep.report_search import write_search_report
+    from sweep.report.search import write_search_report
 
     files = write_search_report(ResultsDB(env.url), "smoke", tmp_path / "report")
     names = {p.name for p in files}

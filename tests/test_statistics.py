@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from sweep.significance import minimum_detectable_effect, paired_t_power, seeds_for_power
+from sweep.report.significance import minimum_detectable_effect, paired_t_power, seeds_for_power
 
 
 def _simulated_power(effect, sd, n, alpha, trials=40_000, seed=0):
@@ -36,7 +36,7 @@ def test_minimum_detectable_effect_is_where_power_reaches_the_target():
 
 
 def test_holm_adjustment_steps_down_and_stays_monotone():
-    from sweep.significance import adjust_p_values
+    from sweep.report.significance import adjust_p_values
 
     p = [0.01, 0.04, 0.03, None, 0.005]
     # m = 4 tests: sorted 0.005, 0.01, 0.03, 0.04 -> x4, x3, x2, x1 = 0.02, 0.03, 0.06, 0.04 -> monotone 0.06 for the last.
@@ -47,7 +47,7 @@ def test_holm_adjustment_steps_down_and_stays_monotone():
 
 
 def test_bh_adjustment_and_none():
-    from sweep.significance import adjust_p_values
+    from sweep.report.significance import adjust_p_values
 
     p = [0.01, 0.04, 0.03, 0.005]
     # BH: sorted 0.005, 0.01, 0.03, 0.04 x m / rank = 0.02, 0.02, 0.04, 0.04 (monotone from the top).
@@ -61,7 +61,7 @@ def test_bh_adjustment_and_none():
 
 
 def test_wilcoxon_note_counts_nonzero_differences_not_matched_seeds():
-    from sweep.significance import paired_test
+    from sweep.report.significance import paired_test
 
     base = {s: 1.0 for s in range(6)}
     row = {0: 1.0, 1: 1.0, 2: 1.0, 3: 1.5, 4: 1.7, 5: 1.9}  # 6 matched, 3 nonzero

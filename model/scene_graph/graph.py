@@ -32,35 +32,20 @@ from typing import Any
 import numpy as np
 import shapely
 
-from model.config import SceneGraphConfig
 from model.data.records import Box
 from model.errors import DataError, InputError
-
-EGO = "ego"
-
-# Traffic participants (the paper's "vehicles, cyclists, and pedestrians") and the static
-# objects that join them only on request.
-ACTOR_CLASSES: tuple[str, ...] = (
-    "car",
-    "truck",
-    "construction_vehicle",
-    "bus",
-    "trailer",
-    "motorcycle",
-    "bicycle",
-    "pedestrian",
+from model.scene_graph.config import (
+    ACTOR_CLASSES,
+    DIRECTION_RELATIONS,
+    EGO,
+    HEADING_RELATIONS,
+    LATERAL_RELATIONS,
+    MOTION_STATES,
+    STATIC_CLASSES,
+    SceneGraphConfig,
+    validate_config,
 )
-STATIC_CLASSES: tuple[str, ...] = ("barrier", "traffic_cone")
 
-DIRECTION_RELATIONS: tuple[str, ...] = (
-    "in_direct_front_of",
-    "in_side_front_of",
-    "at_side_rear_of",
-    "at_direct_rear_of",
-)
-LATERAL_RELATIONS: tuple[str, ...] = ("to_left_of", "to_right_of")
-HEADING_RELATIONS: tuple[str, ...] = ("same_direction", "oncoming", "crossing")
-MOTION_STATES: tuple[str, ...] = ("moving", "stopped", "parked")
 # Relation kinds in the order every serialiser lists an actor's edges.
 EDGE_KINDS: tuple[str, ...] = ("proximity", "direction", "lateral", "heading", "visibility")
 
@@ -151,54 +136,6 @@ class SceneGraph:
 
     def to_json(self, indent: int | None = 2) -> str:
         return json.dumps(self.to_dict(), indent=indent, sort_keys=False, allow_nan=False)
-
-
-def validate_config(cfg: SceneGraphConfig) -> None:
-    """InputError naming the scene_graph key when the thresholds are inconsistent."""
-    if cfg.max_actors < 1:
-        raise InputError(f"scene_graph.max_actors: must be >= 1, got {cfg.max_actors}")
-    for key in ("max_range_m", "direction_range_m", "ego_length_m", "ego_width_m"):
-        if getattr(cfg, key) <= 0:
-            raise InputError(f"scene_graph.{key}: must be > 0, got {getattr(cfg, key)}")
-    for key in ("moving_speed_mps", "lateral_deadband_m"):
-        if getattr(cfg, key) < 0:
-            raise InputError(f"scene_graph.{key}: must be >= 0, got {getattr(cfg, key)}")
-    bins = cfg.proximity_bins_m
-    if len(bins) != len(cfg.proximity_names):
-        raise InputError(
-            f"scene_graph.proximity_names: {len(cfg.proximity_names)} names for "
-            f"{len(bins)} proximity_bins_m edges"
-        )
-    if any(b <= 0 for b in bins) or any(b2 <= b1 for b1, b2 in zip(bins, bins[1:])):
-        raise InputError(f"scene_graph.proximity_bins_m: must be positive and increasing, got {list(bins)}")
-    if not (0 <= cfg.direction_front_deg <= cfg.direction_side_deg <= cfg.direction_rear_deg <= 180):
-        raise InputError(
-            "scene_graph.direction_front_deg <= direction_side_deg <= direction_rear_deg must lie "
-            f"in [0, 180], got {cfg.direction_front_deg}, {cfg.direction_side_deg}, {cfg.direction_rear_deg}"
-        )
-    if not (0 <= cfg.heading_same_deg <= cfg.heading_oncoming_deg <= 180):
-        raise InputError(
-            "scene_graph.heading_same_deg <= heading_oncoming_deg must lie in [0, 180], got "
-            f"{cfg.heading_same_deg}, {cfg.heading_oncoming_deg}"
-        )
-    if len(cfg.visibility_names) != 4:
-        raise InputError(
-            f"scene_graph.visibility_names: needs 4 names (levels 1..4), got {len(cfg.visibility_names)}"
-        )
-    names = list(cfg.proximity_names) + list(cfg.visibility_names)
-    for name in names:
-        if not name or any(c.isspace() for c in name):
-            raise InputError(f"scene_graph: relation name {name!r} must be non-empty without spaces")
-    # The structured text lists an actor's relations by name alone: every name must be unique.
-    fixed = DIRECTION_RELATIONS + LATERAL_RELATIONS + HEADING_RELATIONS + MOTION_STATES + (EGO,)
-    seen: set[str] = set()
-    for name in names + list(fixed):
-        if name in seen:
-            raise InputError(
-                f"scene_graph: relation name {name!r} occurs twice in proximity_names/visibility_names"
-                " or clashes with a built-in relation"
-            )
-        seen.add(name)
 
 
 def node_classes(cfg: SceneGraphConfig) -> tuple[str, ...]:

@@ -22,8 +22,8 @@ import pandas as pd
 
 from model.errors import InputError
 from model.metrics import METRIC_KEYS
-from sweep.report_paper import PAPER_CAVEAT, PaperValues, paper_values_for
-from sweep.significance import TEST_DESCRIPTIONS, check_test, min_wilcoxon_p, paired_test
+from sweep.report.paper import PAPER_CAVEAT, PaperValues, paper_values_for
+from sweep.report.significance import TEST_DESCRIPTIONS, check_test, min_wilcoxon_p, paired_test
 
 VAL_SPLIT = "val"
 HORIZON_METRICS: tuple[str, ...] = tuple(METRIC_KEYS)

@@ -4,7 +4,7 @@
     # -> report/paper-relational-grounding/{tables.tex, table1.tex, table2.tex, tables.md,
     #    tables.csv, values.csv, table1_lambda.png, table2_lambda.png}
 
-The numbers come from report_tables (sweep/report_tables.py); LaTeX, Markdown and the figures
+The numbers come from report_tables (sweep/report/tables.py); LaTeX, Markdown and the figures
 from their own modules. Every file is written to a temporary name in its folder and renamed
 into place, so a reader never sees half a table, and nothing is written outside
 out_dir/<sweep>/.
@@ -13,7 +13,6 @@ out_dir/<sweep>/.
 from __future__ import annotations
 
 import dataclasses
-import re
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
@@ -26,50 +25,21 @@ from rich.text import Text
 
 from model.atomic_file import atomic_open, write_atomic
 from model.errors import InputError
-from sweep.report_figures import lambda_figure, lambda_series
-from sweep.report_latex import document_tex, table_tex
-from sweep.report_layout import MISSING, build_layout, caption, cell, paper_cell, stub_value
-from sweep.report_markdown import document_md, table_md
-from sweep.report_search import write_search_report
-from sweep.report_tables import TableResult, load_spec, report_tables
+from sweep.report.figures import lambda_figure, lambda_series
+from sweep.report.latex import document_tex, table_tex
+from sweep.report.paths import safe_name, sweep_folder
+from sweep.report.layout import MISSING, build_layout, caption, cell, paper_cell, stub_value
+from sweep.report.markdown import document_md, table_md
+from sweep.report.search import write_search_report
+from sweep.report.tables import TableResult, load_spec, report_tables
 
 FORMATS: tuple[str, ...] = ("latex", "markdown", "csv")
 LATEX_DOCUMENT = "tables.tex"
 MARKDOWN_DOCUMENT = "tables.md"
 CSV_TABLES = "tables.csv"
 CSV_VALUES = "values.csv"
-_UNSAFE = re.compile(r"[^A-Za-z0-9_.-]+")
 
 __all__ = ["FORMATS", "TableResult", "report_tables", "write_report", "render_summary", "sweep_folder", "safe_name"]
-
-
-# --------------------------------------------------------------------------------------------
-# Paths and atomic files
-# --------------------------------------------------------------------------------------------
-
-
-def safe_name(name: str, *, what: str = "sweep name") -> str:
-    """`name` as one folder or file name: InputError for anything that names a path
-    ('..', separators, NUL), other unusual characters replaced by '_'."""
-    if not name or not name.strip():
-        raise InputError(f"the {what} is empty")
-    if "\x00" in name or "/" in name or "\\" in name or name.strip() in (".", ".."):
-        raise InputError(f"the {what} {name!r} is a path, not a name: a report folder cannot leave the report directory")
-    safe = _UNSAFE.sub("_", name.strip()).lstrip(".")
-    if not safe or safe.strip("_") == "":
-        raise InputError(f"the {what} {name!r} has no character usable in a file name")
-    return safe[:120]
-
-
-def sweep_folder(out_dir: Path, sweep: str) -> Path:
-    """out_dir/<safe sweep name>, checked to lie inside out_dir even through links."""
-    root = Path(out_dir)
-    folder = root / safe_name(sweep)
-    real_root = root.resolve()
-    real = folder.resolve()
-    if real_root != real.parent and real_root not in real.parents:
-        raise InputError(f"the report folder {folder} resolves to {real}, outside {real_root}")
-    return folder
 
 
 def _file_names(tables: Sequence[TableResult]) -> dict[str, str]:

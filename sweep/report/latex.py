@@ -11,7 +11,7 @@ import re
 import unicodedata
 from collections.abc import Sequence
 
-from sweep.report_layout import (
+from sweep.report.layout import (
     MISSING,
     TableLayout,
     build_layout,
@@ -20,7 +20,7 @@ from sweep.report_layout import (
     paper_cell,
     stub_value,
 )
-from sweep.report_tables import TableResult
+from sweep.report.tables import TableResult
 
 PACKAGES: tuple[str, ...] = ("booktabs", "amsmath", "xcolor")
 

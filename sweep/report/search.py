@@ -22,6 +22,7 @@ import pandas as pd
 
 from model.atomic_file import atomic_open, write_atomic
 from model.errors import InputError
+from sweep.report.paths import sweep_folder
 
 BEST_ROWS = 10  # rows of the best-trials table (one objective)
 _LABELS = {"l2_avg": "Avg L2 (m)", "collision_avg": "Avg collision (%)"}
@@ -45,7 +46,8 @@ def search_summary(db: Any, sweep: str) -> SearchSummary | None:
     from optuna.trial import TrialState
 
     from sweep.grid import SearchRange, SearchSpec
-    from sweep.search import OBJECTIVES, optuna_storage, setting_from_params
+    from sweep.search.space import setting_from_params
+    from sweep.search.study import OBJECTIVES, optuna_storage
 
     sweeps = db.sweeps()
     hit = sweeps[sweeps["name"] == sweep] if len(sweeps) else sweeps
@@ -114,7 +116,7 @@ def _counts(s: SearchSummary) -> str:
 
 
 def search_markdown(s: SearchSummary, figure: str | None) -> str:
-    from sweep.report_markdown import md_escape
+    from sweep.report.markdown import md_escape
 
     cols = ["Trial", "Source", "Target", "λ_SG", "λ_temp", *(_LABELS.get(m, m) for m in s.metrics)]
     lines = [f"## {md_escape(_title(s))}", "", "| " + " | ".join(cols) + " |",
@@ -132,7 +134,7 @@ def search_markdown(s: SearchSummary, figure: str | None) -> str:
 
 
 def search_latex(s: SearchSummary) -> str:
-    from sweep.report_latex import latex_escape
+    from sweep.report.latex import latex_escape
 
     heads = ["Trial", "Source", "Target", r"$\lambda_{SG}$", r"$\lambda_{temp}$",
              *(latex_escape(_LABELS.get(m, m)) for m in s.metrics)]
@@ -185,8 +187,6 @@ def write_search_report(db: Any, sweep: str, out_dir: Path, *, formats=("latex",
                         figures: bool = True, console: Any = None, quiet: bool = True) -> list[Path]:
     """Write the sweep's search section into out_dir/<sweep>/ (search.md / search.tex /
     search.csv and a figure); [] when the sweep has no search with trials."""
-    from sweep.report import sweep_folder
-
     summary = search_summary(db, sweep)
     if summary is None:
         return []

@@ -1,4 +1,4 @@
-"""The paper's published numbers (sweep/paper_values.yaml) and their lookup by setting.
+"""The paper's published numbers (sweep/report/paper_values.yaml) and their lookup by setting.
 
 They are shown beside a sweep's own numbers when the sweep's grid names the paper; they come
 from nuScenes and VAD's rasterised collision, ours from the synthetic world and centre-sampled
@@ -146,8 +146,8 @@ def parse_paper_values(text: str, name: str = PAPER_VALUES_FILE) -> PaperValues:
 
 
 def load_paper_values() -> PaperValues:
-    """The packaged sweep/paper_values.yaml."""
-    text = resources.files("sweep").joinpath(PAPER_VALUES_FILE).read_text(encoding="utf-8")
+    """The packaged sweep/report/paper_values.yaml."""
+    text = resources.files("sweep.report").joinpath(PAPER_VALUES_FILE).read_text(encoding="utf-8")
     return parse_paper_values(text)
 
 

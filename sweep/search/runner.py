@@ -1,307 +1,44 @@
-"""`sweep search`: an Optuna search over the alignment weights, on the results database.
+"""`sweep search`: the trials of a grid's `search:` block, trained by the sweep's scheduler.
 
-    run_search(spec, db, settings, n_trials=24)   # the grid's `search:` block drives it
+    Search(spec, db, settings, reporter_factory).run(confirm=2)
 
-The study lives in Optuna's own tables in the same database as the results (Optuna's RDB
-storage at the same URL), so `optuna.load_study(study_name=..., storage=URL)` and
-optuna-dashboard open it as it is. Every trial is a run of the orchestrator: its parameters,
-the grid's fixed settings and a seed make a canonical configuration whose hash is the run id;
-the run is registered in the results database (as a member of the study's own sweep, table
-"trials") and trained by the same scheduler, slots and worker processes as `sweep run`.
-So a trial that asks for a setting that already has a finished run reuses its result and
-trains nothing, and the grid's completed runs warm-start the study.
-
-Trials use Optuna's ask-and-tell interface in batches of n_parallel: ask, train the batch's
-runs through the scheduler, tell each trial its run's outcome (COMPLETE with the objective
-from the run's last validation epoch; PRUNED; FAIL for a failed or diverged run). Pruning
-happens inside the worker process: it loads the study, reports each validation epoch to its
-trial and stops training when the study's pruner says so (the run ends "pruned"). A trial
-left running by an interrupted search is adopted by the next one, whose scheduler resumes its
-run (from the run's checkpoint) or picks up its finished result.
-
-Parameters of a trial (names as Optuna records them):
-    target                     categorical over search.targets
-    lambda_sg, lambda_temp     a float in the range (log or linear, optional step); absent
-                               when fixed in the grid, or when the `_zero` choice below is True
-    lambda_sg_zero, ...        with `zero: true` on a range: categorical [False, True], True
-                               meaning the weight is exactly 0 (which a log range cannot reach)
+Every trial is a run of the orchestrator (see space.py): it is registered in the results
+database as a member of the study's own sweep, table "trials", and trained by the same
+scheduler, slots and worker processes as `sweep run`; the grid's completed runs warm-start the
+study (warm_start.py). Trials use Optuna's ask-and-tell interface, up to n_parallel in flight:
+the scheduler asks for more work whenever a run ends, and each finished trial is told its
+runs' outcome (COMPLETE with the objective from the runs' last validation epoch; PRUNED; FAIL
+for a failed or diverged run). Pruning happens in the worker (pruning.py). A trial left
+running by an interrupted search is adopted by the next one, whose scheduler resumes its run
+(from the run's checkpoint) or picks up its finished result.
 """
 
 from __future__ import annotations
 
 import copy
-import math
 import os
 import socket
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 from model.errors import InputError
-from sweep.grid import Membership, RunSpec, SearchRange, SearchSpec, SweepSpec, canonical_config, run_id_for
+from sweep.execution.scheduler import PlannedRun, Reporter, SweepOutcome, SweepScheduler, SweepSettings
+from sweep.execution.slots import detect_gpus, plan_slots
+from sweep.grid import Membership, RunSpec, SearchSpec, SweepSpec, run_id_for
+from sweep.search.objectives import last_val_values, objective_values
+from sweep.search.pruning import worker_trial_args
+from sweep.search.space import Setting, canonical_setting, run_config, setting_from_params, setting_runs, suggest
+from sweep.search.study import OBJECTIVES, open_study, search_block
+from sweep.search.warm_start import warm_start
 
 if TYPE_CHECKING:
     import optuna
 
     from sweep.db import ResultsDB
-    from sweep.executor import PlannedRun, Reporter, SweepOutcome, SweepSettings
 
-STUDY_ATTR = "sgsweep"  # study user attr: how the search is set up (read by workers)
 TRIALS_TABLE = "trials"  # the study's sweep: one row per trial
 CONFIRM_TABLE = "search_confirm"  # the grid's sweep: the best settings with the grid's seeds
-LAMBDAS: tuple[str, ...] = ("lambda_sg", "lambda_temp")
-OBJECTIVES: dict[str, tuple[str, ...]] = {
-    "l2": ("l2_avg",),
-    "collision": ("collision_avg",),
-    "both": ("l2_avg", "collision_avg"),
-}
-SQLITE_TIMEOUT_S = 30.0
-VAL_SPLIT = "val"
-
-
-# --------------------------------------------------------------------------------------------
-# Storage and study
-# --------------------------------------------------------------------------------------------
-
-
-def optuna_storage(url: str) -> "optuna.storages.RDBStorage":
-    """Optuna's RDB storage at the results database's URL.
-
-    SQLite: the file is in WAL mode (ResultsDB sets it, and it persists in the file); the
-    connection timeout is the busy timeout, so a writer waits for the lock instead of failing
-    with "database is locked". Python's sqlite3 opens a transaction only before a write, so
-    Optuna's read-then-write sessions never hold a stale read snapshot when they start writing.
-    """
-    import optuna
-    from sqlalchemy.engine import make_url
-
-    u = make_url(url)
-    kwargs: dict[str, Any] = {}
-    if u.get_backend_name() == "sqlite":
-        if not u.database or u.database == ":memory:" or "mode=memory" in str(u):
-            raise InputError(f"{url}: a search needs a database its worker processes share "
-                             "(a SQLite file or a server), not an in-memory one")
-        kwargs = {"connect_args": {"timeout": SQLITE_TIMEOUT_S}}
-    else:
-        kwargs = {"pool_pre_ping": True}
-    return optuna.storages.RDBStorage(url, engine_kwargs=kwargs)
-
-
-def directions(search: SearchSpec) -> list[str]:
-    return ["minimize"] * len(OBJECTIVES[search.objective])
-
-
-def study_attrs(spec: SweepSpec) -> dict[str, Any]:
-    """What a worker needs to prune a trial (stored as the study's user attr "sgsweep")."""
-    from model.config import RunConfig
-
-    s = _search(spec)
-    return {
-        "sweep": spec.name,
-        "objective": s.objective,
-        "metrics": list(OBJECTIVES[s.objective]),
-        "pruner": s.pruner,
-        "pruner_startup_trials": s.pruner_startup_trials,
-        "pruner_warmup_epochs": s.pruner_warmup_epochs,
-        "prune_above": s.prune_above,
-        "epochs": RunConfig.from_dict(copy.deepcopy(spec.base)).train.epochs,
-    }
-
-
-def make_pruner(attrs: Mapping[str, Any]) -> "optuna.pruners.BasePruner":
-    import optuna
-
-    kind = attrs.get("pruner", "none")
-    if kind == "none":
-        return optuna.pruners.NopPruner()
-    if kind == "median":
-        return optuna.pruners.MedianPruner(n_startup_trials=int(attrs.get("pruner_startup_trials", 5)),
-                                           n_warmup_steps=int(attrs.get("pruner_warmup_epochs", 0)))
-    if kind == "hyperband":
-        return optuna.pruners.HyperbandPruner(min_resource=1, max_resource=max(1, int(attrs.get("epochs", 1))))
-    if kind == "successive_halving":
-        return optuna.pruners.SuccessiveHalvingPruner()
-    if kind == "threshold":
-        # The objectives are minimised: a value above the bound ends the trial.
-        return optuna.pruners.ThresholdPruner(upper=float(attrs["prune_above"]))
-    raise InputError(f"unknown pruner {kind!r}")
-
-
-def make_sampler(search: SearchSpec, seed: int) -> "optuna.samplers.BaseSampler":
-    import optuna
-
-    s = search.sampler
-    if s == "tpe":
-        # constant_liar: trials of one batch run at the same time; without it they cluster.
-        return optuna.samplers.TPESampler(seed=seed, constant_liar=search.n_parallel > 1)
-    if s == "random":
-        return optuna.samplers.RandomSampler(seed=seed)
-    if s == "nsga2":
-        # A generation as large as the default (50) would leave a search of a few dozen trials
-        # in its random first generation; a quarter of the budget lets it evolve.
-        return optuna.samplers.NSGAIISampler(seed=seed, population_size=max(2, min(50, search.n_trials // 4)))
-    if s == "gp":
-        return optuna.samplers.GPSampler(seed=seed)
-    if s == "qmc":
-        return optuna.samplers.QMCSampler(seed=seed)
-    if s == "cmaes":
-        try:
-            import cmaes  # noqa: F401
-        except ImportError:
-            raise InputError("search.sampler cmaes needs the `cmaes` package (pip install cmaes)") from None
-        return optuna.samplers.CmaEsSampler(seed=seed)
-    raise InputError(f"unknown sampler {s!r}")
-
-
-def _search(spec: SweepSpec) -> SearchSpec:
-    if spec.search is None:
-        where = f"{spec.path}: " if spec.path else ""
-        raise InputError(f"{where}the grid has no `search:` block (see docs/grid.md, Search)")
-    return spec.search
-
-
-def open_study(spec: SweepSpec, url: str, *, seed_offset: int | None = None) -> "optuna.Study":
-    """Create or load the grid's study (directions from the objective); the sampler's seed is
-    search.sampler_seed plus the number of trials so far, so that a resumed search does not
-    draw the first points again."""
-    import optuna
-
-    s = _search(spec)
-    storage = optuna_storage(url)
-    try:
-        existing = optuna.load_study(study_name=s.study, storage=storage)
-    except KeyError:
-        existing = None
-    if existing is not None and [d.name.lower() for d in existing.directions] != directions(s):
-        have = ", ".join(d.name.lower() for d in existing.directions)
-        raise InputError(f"study {s.study!r} exists with {len(existing.directions)} objective(s) ({have}); "
-                         f"objective {s.objective!r} needs {len(directions(s))}: use another search.study")
-    n = len(existing.get_trials(deepcopy=False)) if existing is not None else 0
-    seed = s.sampler_seed + (n if seed_offset is None else seed_offset)
-    attrs = study_attrs(spec)
-    study = optuna.create_study(study_name=s.study, storage=storage, directions=directions(s),
-                                sampler=make_sampler(s, seed), pruner=make_pruner(attrs), load_if_exists=True)
-    study.set_user_attr(STUDY_ATTR, attrs)
-    return study
-
-
-# --------------------------------------------------------------------------------------------
-# Parameters <-> settings <-> runs
-# --------------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class Setting:
-    target: str
-    lambda_sg: float
-    lambda_temp: float
-
-    def label(self) -> str:
-        if self.lambda_sg == 0 and self.lambda_temp == 0:
-            return "target=none"
-        return f"target={self.target} lambda_sg={self.lambda_sg:.4g} lambda_temp={self.lambda_temp:.4g}"
-
-
-def _clean(v: float) -> float:
-    # A stepped range gives low + k * step in binary floating point (0.30000000000000004);
-    # twelve significant digits make it the number the grid writes, so the run ids agree.
-    out = float(f"{float(v):.12g}")
-    return 0.0 if out == 0 else out
-
-
-def distributions(search: SearchSpec) -> dict[str, "optuna.distributions.BaseDistribution"]:
-    """Every parameter the search can suggest, with its distribution."""
-    from optuna.distributions import CategoricalDistribution, FloatDistribution
-
-    out: dict[str, Any] = {"target": CategoricalDistribution(list(search.targets))}
-    for name in LAMBDAS:
-        r = getattr(search, name)
-        if isinstance(r, SearchRange):
-            if r.zero:
-                out[f"{name}_zero"] = CategoricalDistribution([False, True])
-            out[name] = FloatDistribution(r.low, r.high, log=r.log, step=r.step)
-    return out
-
-
-def suggest(trial: "optuna.trial.Trial", search: SearchSpec) -> Setting:
-    """Ask the trial for its parameters (define-by-run: a `_zero` choice hides the range)."""
-    target = trial.suggest_categorical("target", list(search.targets))
-    values: dict[str, float] = {}
-    for name in LAMBDAS:
-        r = getattr(search, name)
-        if not isinstance(r, SearchRange):
-            values[name] = float(r)
-            continue
-        if r.zero and trial.suggest_categorical(f"{name}_zero", [False, True]):
-            values[name] = 0.0
-            continue
-        values[name] = _clean(trial.suggest_float(name, r.low, r.high, log=r.log, step=r.step))
-    return Setting(str(target), values["lambda_sg"], values["lambda_temp"])
-
-
-def setting_from_params(params: Mapping[str, Any], search: SearchSpec) -> Setting | None:
-    """The setting a trial's recorded parameters stand for (None: they are incomplete)."""
-    if "target" not in params:
-        return None
-    values: dict[str, float] = {}
-    for name in LAMBDAS:
-        r = getattr(search, name)
-        if not isinstance(r, SearchRange):
-            values[name] = float(r)
-        elif r.zero and params.get(f"{name}_zero") is True:
-            values[name] = 0.0
-        elif name in params:
-            values[name] = _clean(params[name])
-        else:
-            return None
-    return Setting(str(params["target"]), values["lambda_sg"], values["lambda_temp"])
-
-
-def params_for(setting: Setting, search: SearchSpec) -> dict[str, Any] | None:
-    """Trial parameters giving `setting`, or None when it lies outside the search space."""
-    target = setting.target
-    if target == "none":  # the baseline: every target is the same run once both weights are 0
-        if setting.lambda_sg or setting.lambda_temp:
-            return None
-        target = search.targets[0]
-    if target not in search.targets:
-        return None
-    params: dict[str, Any] = {"target": target}
-    for name in LAMBDAS:
-        v = float(getattr(setting, name))
-        r = getattr(search, name)
-        if not isinstance(r, SearchRange):
-            if not math.isclose(v, float(r), rel_tol=1e-9, abs_tol=1e-12):
-                return None
-            continue
-        if r.zero:
-            params[f"{name}_zero"] = v == 0
-            if v == 0:
-                continue
-        if not (r.low <= v <= r.high):
-            return None
-        if r.step is not None:
-            k = (v - r.low) / r.step
-            if not math.isclose(k, round(k), abs_tol=1e-9):
-                return None
-        params[name] = v
-    return params
-
-
-def run_config(spec: SweepSpec, setting: Setting, seed: int) -> dict[str, Any]:
-    """The canonical configuration of `setting` with the grid's fixed settings and `seed`."""
-    d = copy.deepcopy(spec.base)
-    d.update(target=setting.target, lambda_sg=float(setting.lambda_sg), lambda_temp=float(setting.lambda_temp),
-             seed=int(seed))
-    return canonical_config(d)
-
-
-def setting_runs(spec: SweepSpec, setting: Setting, seeds: Sequence[int]) -> list[RunSpec]:
-    out = []
-    for seed in seeds:
-        cfg = run_config(spec, setting, seed)
-        out.append(RunSpec(id=run_id_for(cfg), config=cfg, seed=int(seed)))
-    return out
 
 
 # --------------------------------------------------------------------------------------------
@@ -312,7 +49,7 @@ def setting_runs(spec: SweepSpec, setting: Setting, seeds: Sequence[int]) -> lis
 def search_sweep_spec(spec: SweepSpec) -> dict[str, Any]:
     """sweeps.spec_json of the study's own sweep (its table "trials" comes from memberships)."""
     grid = spec.to_dict()
-    s = _search(spec)
+    s = search_block(spec)
     return {
         "name": s.study,
         "kind": "search",
@@ -326,138 +63,6 @@ def search_sweep_spec(spec: SweepSpec) -> dict[str, Any]:
         "tables": [],
         "search": grid["search"],
     }
-
-
-def last_val_values(db: "ResultsDB", run_ids: Iterable[str]) -> dict[str, dict[str, float | None]]:
-    """run id -> metrics of its last validation epoch (as the report reads them)."""
-    from sweep.report_tables import last_val_metrics
-
-    ids = list(dict.fromkeys(run_ids))
-    return last_val_metrics(db.metrics(ids)) if ids else {}
-
-
-def objective_values(metrics: Sequence[Mapping[str, float | None]], keys: Sequence[str]) -> list[float] | None:
-    """Per objective key the mean over the runs (seeds); None when any value is missing or NaN."""
-    out = []
-    for k in keys:
-        vals = [m.get(k) for m in metrics]
-        if not vals or any(v is None or not math.isfinite(v) for v in vals):
-            return None
-        out.append(sum(vals) / len(vals))  # type: ignore[arg-type]
-    return out
-
-
-def val_curve(db: "ResultsDB", run_ids: Sequence[str], key: str) -> dict[int, float]:
-    """epoch -> mean over the runs of `key` on the validation split (epochs every run has)."""
-    from sweep.db import split_metric_key
-
-    name, horizon = split_metric_key(key)
-    df = db.metrics(list(run_ids))
-    if len(df) == 0:
-        return {}
-    df = df[(df["split"] == VAL_SPLIT) & (df["name"] == name) & (df["horizon"] == horizon)].dropna(subset=["value"])
-    per = df.groupby("epoch")
-    out = {}
-    for epoch, g in per:
-        if g["run_id"].nunique() == len(set(run_ids)):
-            out[int(epoch)] = float(g["value"].mean())
-    return out
-
-
-# --------------------------------------------------------------------------------------------
-# Warm start from the grid
-# --------------------------------------------------------------------------------------------
-
-
-def _used_run_sets(study: "optuna.Study") -> set[tuple[str, ...]]:
-    return {tuple(sorted(t.user_attrs.get("run_ids", []))) for t in study.get_trials(deepcopy=False)
-            if t.user_attrs.get("run_ids")}
-
-
-def warm_start(study: "optuna.Study", spec: SweepSpec, db: "ResultsDB") -> list[int]:
-    """Add the grid's completed settings that lie in the search space as completed trials
-    (params, objective values, per-epoch values for pruners), each once: the run ids a trial
-    stands for are in its user attrs, and a setting whose runs a trial already holds is skipped.
-    Returns the numbers of the trials added."""
-    import optuna
-
-    s = _search(spec)
-    keys = OBJECTIVES[s.objective]
-    runs = db.runs(spec.name)
-    if len(runs) == 0:
-        return []
-    done = {str(r["id"]): r for r in runs.to_dict("records") if r["status"] == "completed"}
-    settings: dict[Setting, None] = {}
-    for r in done.values():
-        settings.setdefault(Setting(str(r["target"]), _clean(r["lambda_sg"]), _clean(r["lambda_temp"])), None)
-    used = _used_run_sets(study)
-    dists = distributions(s)
-    added: list[int] = []
-    for setting in settings:
-        params = params_for(setting, s)
-        if params is None:
-            continue
-        ids = [r.id for r in setting_runs(spec, setting, s.seeds)]
-        if not all(i in done for i in ids) or tuple(sorted(ids)) in used:
-            continue  # another config (other overrides), seeds missing, or added before
-        metrics = last_val_values(db, ids)
-        values = objective_values([metrics.get(i, {}) for i in ids], keys)
-        if values is None:
-            continue
-        inter = val_curve(db, ids, keys[0]) if len(keys) == 1 else None
-        trial = optuna.trial.create_trial(
-            params=params, distributions={k: dists[k] for k in params}, values=values,
-            intermediate_values=inter or None,
-            user_attrs={"source": "grid", "sweep": spec.name, "run_ids": ids, "setting": setting.label()})
-        study.add_trial(trial)
-        used.add(tuple(sorted(ids)))
-        added.append(len(study.get_trials(deepcopy=False)) - 1)
-    return added
-
-
-# --------------------------------------------------------------------------------------------
-# Pruning, in the worker
-# --------------------------------------------------------------------------------------------
-
-
-class TrialPruning:
-    """The worker's side of pruning: report a validation epoch to its trial, ask the pruner.
-
-    The pruner is rebuilt from the study's "sgsweep" user attr (the search stores it), so the
-    worker prunes exactly as the search was configured.
-    """
-
-    def __init__(self, url: str, study_name: str, trial_number: int) -> None:
-        import optuna
-
-        storage = optuna_storage(url)
-        summary = optuna.load_study(study_name=study_name, storage=storage)
-        self.attrs = dict(summary.user_attrs.get(STUDY_ATTR) or {})
-        self.study = optuna.load_study(study_name=study_name, storage=storage, pruner=make_pruner(self.attrs))
-        study_id = storage.get_study_id_from_name(study_name)
-        self.trial = optuna.trial.Trial(self.study, storage.get_trial_id_from_study_id_trial_number(study_id, trial_number))
-        self.metric = (self.attrs.get("metrics") or ["l2_avg"])[0]
-        self.enabled = len(self.study.directions) == 1 and self.attrs.get("pruner", "none") != "none"
-
-    def should_stop(self, epoch: int, metrics: Mapping[str, float]) -> bool:
-        """Report `metrics[metric]` at step `epoch`; True when the trial should be pruned."""
-        import optuna
-
-        if not self.enabled:
-            return False
-        value = metrics.get(self.metric)
-        if value is None or not math.isfinite(float(value)):
-            return False  # a non-finite loss is the trainer's to call diverged
-        try:
-            self.trial.report(float(value), int(epoch))
-            return bool(self.trial.should_prune())
-        except optuna.exceptions.UpdateFinishedTrialError:
-            return False  # the search already settled the trial (e.g. it was adopted and told)
-
-
-def worker_trial_args(study: str, trial_number: int) -> list[str]:
-    """What `python -m sweep.worker run` takes to prune its run as `trial_number` of `study`."""
-    return ["--study", study, "--trial", str(trial_number)]
 
 
 # --------------------------------------------------------------------------------------------
@@ -486,7 +91,7 @@ class SearchOutcome:
     trained: list[str] = field(default_factory=list)
     interrupted: bool = False
     failed_runs: list[str] = field(default_factory=list)
-    confirm: "SweepOutcome | None" = None
+    confirm: SweepOutcome | None = None
     notes: list[str] = field(default_factory=list)
 
     @property
@@ -539,7 +144,7 @@ def _state_for(statuses: Sequence[str]) -> str | None:
     return None
 
 
-ReporterFactory = Callable[[], "Reporter"]
+ReporterFactory = Callable[[], Reporter]
 
 
 class Search:
@@ -550,12 +155,12 @@ class Search:
     once and the next trial starts in its slots while the others keep training.
     """
 
-    def __init__(self, spec: SweepSpec, db: "ResultsDB", settings: "SweepSettings", reporter: ReporterFactory, *,
+    def __init__(self, spec: SweepSpec, db: "ResultsDB", settings: SweepSettings, reporter: ReporterFactory, *,
                  n_trials: int | None = None, n_parallel: int | None = None, gpus: Sequence[str] | None = None,
                  note: Callable[[str], None] | None = None, install_signal_handlers: bool = True,
                  scheduler_options: Mapping[str, Any] | None = None) -> None:
         self.spec = spec
-        self.search = _search(spec)
+        self.search = search_block(spec)
         self.db = db
         self.settings = settings
         self.reporter = reporter
@@ -575,8 +180,6 @@ class Search:
     # --- parallelism
 
     def slots_available(self) -> int:
-        from sweep.executor import detect_gpus, plan_slots
-
         if self.gpus is None:
             self.gpus = detect_gpus()
         return len(plan_slots(1 << 20, gpus=self.gpus, runs_per_gpu=self.settings.runs_per_gpu, jobs=self.settings.jobs))
@@ -671,20 +274,16 @@ class Search:
             outcome.adopted.append(t.number)
         return out
 
-    def _schedule(self, sweep: str, planned: Sequence["PlannedRun"], **options: Any) -> "SweepOutcome":
-        from sweep.executor import SweepScheduler
-
+    def _schedule(self, sweep: str, planned: Sequence[PlannedRun], **options: Any) -> SweepOutcome:
         # A pruned run's worker reports to its trial through Optuna: imported once, in the fork server.
-        preload = ("optuna", "sweep.search") if self._prune else ()
+        preload = ("optuna", "sweep.search.pruning") if self._prune else ()
         sched = SweepScheduler(self.db, sweep, planned, self.settings, self.reporter(), gpus=self.gpus,
                                install_signal_handlers=self.install_signal_handlers, preload=preload,
                                **{**self.scheduler_options, **options})
         return sched.run()
 
-    def _planned(self, records: Sequence[TrialRecord]) -> list["PlannedRun"]:
+    def _planned(self, records: Sequence[TrialRecord]) -> list[PlannedRun]:
         """The unfinished runs of `records`' trials, as the scheduler takes them."""
-        from sweep.executor import PlannedRun
-
         runs: dict[str, RunSpec] = {}
         labels: dict[str, str] = {}
         trial_of: dict[str, int] = {}
@@ -755,7 +354,7 @@ class Search:
             self._register(in_flight)
         width = self.parallel()
 
-        def refill() -> list["PlannedRun"]:
+        def refill() -> list[PlannedRun]:
             self._tell_finished(study, outcome, in_flight)
             return self._planned(self._ask_more(study, outcome, in_flight, width))
 
@@ -793,7 +392,7 @@ class Search:
 
     # --- confirmation
 
-    def confirm(self, study: "optuna.Study", k: int) -> "SweepOutcome":
+    def confirm(self, study: "optuna.Study", k: int) -> SweepOutcome:
         """Train the k best settings with every seed of the grid, as table search_confirm of
         the grid's sweep (with the baseline as its first row), so the report sets them
         against the baseline like any other row."""
@@ -818,8 +417,6 @@ class Search:
         all_runs = list({r.id: r for r, _ in rows}.values())
         self.note(f"confirming {len(chosen)} setting(s) with seeds {', '.join(map(str, self.spec.seeds))} "
                   f"as table {CONFIRM_TABLE!r} of sweep {self.spec.name!r}")
-        from sweep.executor import PlannedRun
-
         return self._schedule(self.spec.name, [PlannedRun(id=r.id, config=r.config, seed=r.seed, labels=(labels[r.id],))
                                                for r in all_runs])
 
@@ -837,7 +434,7 @@ def best_settings(study: "optuna.Study", search: SearchSpec, k: int) -> list[tup
     for t in complete:
         s = setting_from_params(t.params, search)
         if s is not None:
-            holders.setdefault(_canonical_setting(s), []).append(t.number)
+            holders.setdefault(canonical_setting(s), []).append(t.number)
     if len(study.directions) == 1:
         ranked = sorted(complete, key=lambda t: (t.value, t.number))
     else:
@@ -852,7 +449,7 @@ def best_settings(study: "optuna.Study", search: SearchSpec, k: int) -> list[tup
         s = setting_from_params(t.params, search)
         if s is None:
             continue
-        c = _canonical_setting(s)
+        c = canonical_setting(s)
         if c in seen:
             continue
         seen.add(c)
@@ -860,10 +457,6 @@ def best_settings(study: "optuna.Study", search: SearchSpec, k: int) -> list[tup
         if len(out) == k:
             break
     return out
-
-
-def _canonical_setting(s: Setting) -> Setting:
-    return Setting("none", 0.0, 0.0) if s.lambda_sg == 0 and s.lambda_temp == 0 else s
 
 
 def describe_trials(study: "optuna.Study") -> list[dict[str, Any]]:
@@ -904,11 +497,3 @@ def print_summary(study: "optuna.Study", search: SearchSpec, console: Any) -> No
     for t in study.get_trials(deepcopy=False):
         counts[t.state.name.lower()] = counts.get(t.state.name.lower(), 0) + 1
     console.print(f"{sum(counts.values())} trials: " + ", ".join(f"{n} {k}" for k, n in sorted(counts.items())))
-
-
-__all__ = [
-    "CONFIRM_TABLE", "OBJECTIVES", "Search", "SearchOutcome", "Setting", "TrialPruning", "best_settings",
-    "describe_trials", "distributions", "make_pruner", "make_sampler", "open_study", "optuna_storage",
-    "params_for", "print_summary", "run_config", "setting_from_params", "setting_runs",
-    "suggest", "warm_start", "worker_trial_args",
-]

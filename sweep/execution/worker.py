@@ -1,7 +1,7 @@
 """One run in its own process, and the sweep's shared preparation.
 
-    python -m sweep.worker run --db URL --run-id ID --results-dir DIR [--claimed] ...
-    python -m sweep.worker prepare --configs FILE.json --results-dir DIR [--progress]
+    python -m sweep.execution.worker run --db URL --run-id ID --results-dir DIR [--claimed] ...
+    python -m sweep.execution.worker prepare --configs FILE.json --results-dir DIR [--progress]
 
 `run` claims the run (unless the parent already did: --claimed), heartbeats from a thread,
 trains it with model.train.train (resuming from results/runs/<id>/ when a checkpoint is
@@ -27,13 +27,19 @@ import sys
 import threading
 import time
 import traceback
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from sweep.executor import EXIT_CANCELLED, EXIT_NOT_CLAIMED, run_dir_for
-
-EXIT_FAILED = 1
-EXIT_INPUT = 2
+from sweep.execution.protocol import (
+    DEFAULT_HEARTBEAT_S,
+    EXIT_CANCELLED,
+    EXIT_FAILED,
+    EXIT_INPUT,
+    EXIT_NOT_CLAIMED,
+    EXIT_OK,
+    run_dir_for,
+)
 
 
 class Cancelled(BaseException):
@@ -187,7 +193,20 @@ def _finite(v: Any) -> bool:
         return False
 
 
+@dataclass
+class Ending:
+    """How a worker's run ends: the status it records (None: nothing, the run is not ours any
+    more), the error text, the worker's exit status and its last log line."""
+
+    status: str | None
+    code: int
+    message: str
+    error: str | None = None
+    train_seconds: float | None = None
+
+
 def run_worker(args: argparse.Namespace, started: float) -> int:
+    """Claim (unless the parent did), heartbeat, train, and record how the run ended."""
     guard = SignalGuard()
     guard.install()
     pid = os.getpid()
@@ -211,104 +230,102 @@ def run_worker(args: argparse.Namespace, started: float) -> int:
         row = db.get_run(args.run_id)
         attempt = int(row["attempts"]) if row else None
     heartbeat = Heartbeat(db, args.run_id, pid=pid, interval_s=args.heartbeat_s, attempt=attempt)
-    state: dict[str, Any] = {"epoch": None, "first_epoch": None}
-
-    def finish(status: str, **kw: Any) -> None:
-        if not db.finish(args.run_id, status, attempt=attempt, **kw):
-            log(f"could not record {status}: the run is no longer this worker's")
-
+    epoch: dict[str, Any] = {"now": None, "first": None}
     try:
         heartbeat.update(phase="starting", attempt=attempt)
         heartbeat.start()
-        config = _read_config(db, args.run_id)
-        from model.config import RunConfig
-        from model.train import StopTraining, train
-        import torch
-
-        cfg = RunConfig.from_dict(config).validate()
-        pruning = None
-        if args.trial is not None:  # a search trial: its pruner decides after each validation
-            from sweep.search import TrialPruning
-
-            pruning = TrialPruning(args.db, args.study, args.trial)
-        if cfg.train.num_threads is None and args.threads:
-            torch.set_num_threads(args.threads)
-
-        def on_progress(p: Any) -> None:
-            state["epoch"] = p.epoch
-            guard.check()
-            if heartbeat.lost.is_set():
-                raise LostClaim(f"run {args.run_id} was re-queued and claimed by another worker")
-            if state["first_epoch"] is None:
-                state["first_epoch"] = p.epoch
-                log(f"training starts at epoch {p.epoch} of {p.epochs}")
-                guard.cooperative()
-            heartbeat.update(
-                phase="training", epoch=p.epoch, epochs=p.epochs, step=p.step,
-                steps_per_epoch=p.steps_per_epoch, losses=dict(p.losses),
-                samples_per_s=p.samples_per_s, first_epoch=state["first_epoch"],
-            )
-
-        def on_evaluation(ev: Any) -> None:
-            if heartbeat.lost.is_set():
-                raise LostClaim(f"run {args.run_id} was re-queued and claimed by another worker")
-            db.record_evaluation(args.run_id, ev.split, ev.epoch, dict(ev.metrics))
-            log(f"evaluation epoch={ev.epoch} split={ev.split} {_fmt_metrics(ev.metrics)}")
-            heartbeat.update(last_evaluation={"epoch": ev.epoch, "split": ev.split, **dict(ev.metrics)})
-            if pruning is not None and ev.split == "val" and pruning.should_stop(ev.epoch, dict(ev.metrics)):
-                raise StopTraining(f"trial {args.trial} of study {args.study!r} pruned at epoch {ev.epoch}")
-
-        log(f"starting training after {time.monotonic() - started:.2f} s of worker start-up (imports, database)")
-        t0 = time.monotonic()
-        try:
-            result = train(cfg, run_dir, results_dir=results_dir, on_evaluation=on_evaluation,
-                           on_progress=on_progress, progress=False)
-        except StopTraining as stop:
-            guard.defer()
-            heartbeat.stop()
-            finish("pruned", error=f"stopped at epoch {state['epoch']}: {stop}",
-                   train_seconds=time.monotonic() - t0)
-            log(f"pruned at epoch {state['epoch']}: {stop}")
-            return 0
-        guard.defer()
-        heartbeat.stop()
-        resumed = getattr(result, "resumed_from_epoch", None)
-        if resumed:
-            log(f"resumed from the checkpoint of epoch {resumed}")
-        if result.outcome == "diverged":
-            text = _divergence_text(result)
-            finish("diverged", error=text, train_seconds=result.train_seconds)
-            log(text)
-        else:
-            finish("completed", train_seconds=result.train_seconds)
-            log(f"completed {result.epochs_completed} epoch(s) in {result.train_seconds:.1f} s: "
-                f"{_fmt_metrics(result.final_metrics)}")
-        timings = getattr(result, "timings", None) or {}
-        if timings:
-            log("time by phase: " + ", ".join(f"{k} {v:.2f} s" for k, v in timings.items()))
-        return 0
+        ending = _train(args, db, run_dir, results_dir, guard, heartbeat, epoch, started)
     except Cancelled as c:
-        guard.defer()
-        heartbeat.stop()
-        finish("cancelled", error=f"cancelled by {c} at epoch {state['epoch']}")
-        log(f"cancelled by {c} at epoch {state['epoch']}; a rerun resumes from the last checkpoint")
-        return EXIT_CANCELLED
+        ending = Ending("cancelled", EXIT_CANCELLED, error=f"cancelled by {c} at epoch {epoch['now']}",
+                        message=f"cancelled by {c} at epoch {epoch['now']}; a rerun resumes from the last checkpoint")
     except LostClaim as exc:
-        guard.defer()
-        heartbeat.stop()
-        log(f"stopped: {exc}")
-        return EXIT_NOT_CLAIMED
+        ending = Ending(None, EXIT_NOT_CLAIMED, message=f"stopped: {exc}")
     except Exception as exc:
-        guard.defer()
-        heartbeat.stop()
-        tb = traceback.format_exc()
-        print(tb, file=sys.stderr, flush=True)
-        from model.errors import InputError
+        ending = _failure(exc, epoch["now"])
+    # From here on a signal waits: the outcome is recorded whole, then the worker exits.
+    guard.defer()
+    heartbeat.stop()
+    if ending.status is not None and not db.finish(args.run_id, ending.status, attempt=attempt, error=ending.error,
+                                                   train_seconds=ending.train_seconds):
+        log(f"could not record {ending.status}: the run is no longer this worker's")
+    log(ending.message)
+    return ending.code
 
-        kind = "bad configuration" if isinstance(exc, InputError) else "error"
-        finish("failed", error=f"{kind} at epoch {state['epoch']}:\n{_tail(tb, 25)}")
-        log(f"failed: {type(exc).__name__}: {exc}")
-        return EXIT_INPUT if isinstance(exc, InputError) else EXIT_FAILED
+
+def _train(args: argparse.Namespace, db: Any, run_dir: Path, results_dir: Path, guard: SignalGuard,
+           heartbeat: Heartbeat, epoch: dict[str, Any], started: float) -> Ending:
+    """Train the run (resuming from its checkpoint), recording each evaluation as it comes."""
+    config = _read_config(db, args.run_id)
+    from model.config import RunConfig
+    from model.train import StopTraining, train
+    import torch
+
+    cfg = RunConfig.from_dict(config).validate()
+    pruning = None
+    if args.trial is not None:  # a search trial: its pruner decides after each validation
+        from sweep.search.pruning import TrialPruning
+
+        pruning = TrialPruning(args.db, args.study, args.trial)
+    if cfg.train.num_threads is None and args.threads:
+        torch.set_num_threads(args.threads)
+
+    def ours() -> None:
+        if heartbeat.lost.is_set():
+            raise LostClaim(f"run {args.run_id} was re-queued and claimed by another worker")
+
+    def on_progress(p: Any) -> None:
+        epoch["now"] = p.epoch
+        guard.check()
+        ours()
+        if epoch["first"] is None:
+            epoch["first"] = p.epoch
+            log(f"training starts at epoch {p.epoch} of {p.epochs}")
+            guard.cooperative()
+        heartbeat.update(
+            phase="training", epoch=p.epoch, epochs=p.epochs, step=p.step,
+            steps_per_epoch=p.steps_per_epoch, losses=dict(p.losses),
+            samples_per_s=p.samples_per_s, first_epoch=epoch["first"],
+        )
+
+    def on_evaluation(ev: Any) -> None:
+        ours()
+        db.record_evaluation(args.run_id, ev.split, ev.epoch, dict(ev.metrics))
+        log(f"evaluation epoch={ev.epoch} split={ev.split} {_fmt_metrics(ev.metrics)}")
+        heartbeat.update(last_evaluation={"epoch": ev.epoch, "split": ev.split, **dict(ev.metrics)})
+        if pruning is not None and ev.split == "val" and pruning.should_stop(ev.epoch, dict(ev.metrics)):
+            raise StopTraining(f"trial {args.trial} of study {args.study!r} pruned at epoch {ev.epoch}")
+
+    log(f"starting training after {time.monotonic() - started:.2f} s of worker start-up (imports, database)")
+    t0 = time.monotonic()
+    try:
+        result = train(cfg, run_dir, results_dir=results_dir, on_evaluation=on_evaluation,
+                       on_progress=on_progress, progress=False)
+    except StopTraining as stop:
+        return Ending("pruned", EXIT_OK, error=f"stopped at epoch {epoch['now']}: {stop}",
+                      train_seconds=time.monotonic() - t0, message=f"pruned at epoch {epoch['now']}: {stop}")
+    resumed = getattr(result, "resumed_from_epoch", None)
+    if resumed:
+        log(f"resumed from the checkpoint of epoch {resumed}")
+    timings = getattr(result, "timings", None) or {}
+    if timings:
+        log("time by phase: " + ", ".join(f"{k} {v:.2f} s" for k, v in timings.items()))
+    if result.outcome == "diverged":
+        text = _divergence_text(result)
+        return Ending("diverged", EXIT_OK, error=text, train_seconds=result.train_seconds, message=text)
+    return Ending("completed", EXIT_OK, train_seconds=result.train_seconds,
+                  message=f"completed {result.epochs_completed} epoch(s) in {result.train_seconds:.1f} s: "
+                          f"{_fmt_metrics(result.final_metrics)}")
+
+
+def _failure(exc: Exception, epoch: int | None) -> Ending:
+    """A run that raised: its traceback goes to worker.log and (its tail) to the database."""
+    from model.errors import InputError
+
+    tb = traceback.format_exc()
+    print(tb, file=sys.stderr, flush=True)
+    kind = "bad configuration" if isinstance(exc, InputError) else "error"
+    return Ending("failed", EXIT_INPUT if isinstance(exc, InputError) else EXIT_FAILED,
+                  error=f"{kind} at epoch {epoch}:\n{_tail(tb, 25)}", message=f"failed: {type(exc).__name__}: {exc}")
 
 
 def _tail(text: str, n: int) -> str:
@@ -349,7 +366,7 @@ def prepare_all(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="python -m sweep.worker", description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(prog="python -m sweep.execution.worker", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
     r = sub.add_parser("run", help="train one run of the results database")
     r.add_argument("--db", required=True, help="SQLAlchemy URL of the results database")
@@ -358,7 +375,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--claimed", action="store_true", help="the caller already claimed the run")
     r.add_argument("--device", default=None, help="device label recorded with the claim")
     r.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0: torch's default)")
-    r.add_argument("--heartbeat-s", type=float, default=5.0)
+    r.add_argument("--heartbeat-s", type=float, default=DEFAULT_HEARTBEAT_S)
     r.add_argument("--attempt", type=int, default=1)
     r.add_argument("--study", default=None, help="Optuna study (in the same database) of the run's trial")
     r.add_argument("--trial", type=int, default=None,
@@ -382,8 +399,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def forked_main(args: list[str], env: dict[str, str], log_path: str | None) -> None:
-    """A worker forked from the fork server (sweep.executor.ForkLauncher): the same as
-    `python -m sweep.worker ARGS` in a new interpreter, with the imports already done.
+    """A worker forked from the fork server (launchers.ForkLauncher): the same as
+    `python -m sweep.execution.worker ARGS` in a new interpreter, with the imports already done.
     Its output goes to log_path (None: the stderr of the sweep it serves)."""
     code = EXIT_FAILED
     try:

@@ -5,8 +5,8 @@ from __future__ import annotations
 import re
 from collections.abc import Sequence
 
-from sweep.report_layout import MISSING, build_layout, caption, cell, paper_cell, stub_value
-from sweep.report_tables import TableResult
+from sweep.report.layout import MISSING, build_layout, caption, cell, paper_cell, stub_value
+from sweep.report.tables import TableResult
 
 _MD_SPECIALS = re.compile(r"([\\`*_\[\]<>|#~])")
 

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from sweep.report_tables import TableResult
+from sweep.report.tables import TableResult
 
 FIGURE_METRICS: tuple[tuple[str, str], ...] = (("l2_avg", "Avg. L2 [m]"), ("collision_avg", "Avg. collision [%]"))
 

@@ -15,7 +15,7 @@ from typing import Any, Literal
 
 import pandas as pd
 
-from sweep.report_tables import DECIMALS, TableResult
+from sweep.report.tables import DECIMALS, TableResult
 
 MISSING = "—"
 PAPER_HEADING = "Published (paper, nuScenes val)"

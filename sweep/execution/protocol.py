@@ -1,0 +1,37 @@
+"""What the scheduler and its workers agree on: exit statuses, run folders, timing defaults.
+
+Both sides import this module and nothing of each other's: a worker is started with a
+command line (launchers.py builds it, worker.py parses it), and talks to the scheduler only
+through the results database (claims, heartbeats, outcomes) and its exit status.
+"""
+
+from __future__ import annotations
+
+import signal
+from pathlib import Path
+
+# Exit statuses of a worker.
+EXIT_OK = 0
+EXIT_FAILED = 1  # the run failed (its traceback is in the database and worker.log)
+EXIT_INPUT = 2  # the run's configuration is invalid
+EXIT_NOT_CLAIMED = 3  # the run belongs to another process (claimed elsewhere, or re-queued as stale)
+EXIT_CANCELLED = 128 + signal.SIGTERM  # stopped by SIGTERM / SIGINT, as a shell reports it
+
+DEFAULT_HEARTBEAT_S = 5.0
+# A run whose heartbeat is older than this is presumed lost and re-queued. Far above the
+# heartbeat, so that a loaded machine or a slow database never re-queues a live run.
+DEFAULT_STALE_AFTER_S = 300.0
+DEFAULT_MAX_ATTEMPTS = 3
+DEFAULT_RUNS_PER_GPU = 1
+# How long workers get to exit after SIGTERM (they stop after their current step) before SIGKILL.
+DEFAULT_GRACE_S = 30.0
+
+
+def heartbeat_for(stale_after_s: float) -> float:
+    """The heartbeat interval for a staleness threshold: a tenth of it, within 0.5-5 s."""
+    return min(DEFAULT_HEARTBEAT_S, max(0.5, stale_after_s / 10))
+
+
+def run_dir_for(results_dir: Path, run_id: str) -> Path:
+    """A run's folder: its checkpoints, exported model, run config and worker.log."""
+    return results_dir / "runs" / run_id
