@@ -21,7 +21,9 @@ reference planners (per-command mean trajectory, stand still) on the same frames
 
 from __future__ import annotations
 
+import argparse
 import json
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -29,6 +31,7 @@ from typing import Any
 import numpy as np
 
 from model.data.records import COMMANDS, FUTURE_STEPS
+from model.errors import InputError
 from model.metrics import EGO_CENTRE_AHEAD_M, STEPS_PER_SECOND, _box_collisions, average_weights, planning_metrics
 
 SPEED_BINS_MPS: tuple[float, ...] = (0.5, 3.0, 6.0, 9.0)  # upper edges; the last bin is open
@@ -245,3 +248,19 @@ def format_breakdowns(breakdowns: list[Breakdown]) -> str:
             extra = f"   n={sizes.get(label, 0)}" if sizes else ""
             lines.append(f"  {label:<22}{cells}{extra}")
     return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m model.metrics", description="Explain a run's planning metric.")
+    parser.add_argument("--explain", type=Path, metavar="RUN_DIR", required=True,
+                        help="a trained run's folder (config.json, model.pt): where its val collisions happen")
+    parser.add_argument("--results-dir", type=Path, help="data and caches (default: RUN_DIR/../..)")
+    parser.add_argument("--json", action="store_true", help="print the breakdowns as JSON")
+    args = parser.parse_args(argv)
+    try:
+        breakdowns = explain_run(args.explain, args.results_dir)
+    except InputError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(json.dumps([b.to_dict() for b in breakdowns], indent=2) if args.json else format_breakdowns(breakdowns))
+    return 0

@@ -26,10 +26,7 @@ command, ego speed, actor class, side and step, beside the reference planners'
 
 from __future__ import annotations
 
-import argparse
-import json
 import sys
-from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
@@ -329,24 +326,9 @@ def planning_metrics(
     return {key: out[key] for key in METRIC_KEYS}
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m model.metrics", description="Explain a run's planning metric.")
-    parser.add_argument("--explain", type=Path, metavar="RUN_DIR", required=True,
-                        help="a trained run's folder (config.json, model.pt): where its val collisions happen")
-    parser.add_argument("--results-dir", type=Path, help="data and caches (default: RUN_DIR/../..)")
-    parser.add_argument("--json", action="store_true", help="print the breakdowns as JSON")
-    args = parser.parse_args(argv)
-    from model.collision_breakdown import explain_run, format_breakdowns
-    from model.errors import InputError
-
-    try:
-        breakdowns = explain_run(args.explain, args.results_dir)
-    except InputError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    print(json.dumps([b.to_dict() for b in breakdowns], indent=2) if args.json else format_breakdowns(breakdowns))
-    return 0
-
-
 if __name__ == "__main__":
+    # `python -m model.metrics --explain RUN_DIR`: the breakdown that explains the metric lives
+    # in its own module, which imports this one.
+    from model.collision_breakdown import main
+
     sys.exit(main())

@@ -33,14 +33,23 @@ def _is_type_checking(node: ast.If) -> bool:
         isinstance(t, ast.Attribute) and t.attr == "TYPE_CHECKING")
 
 
+def _is_main_guard(node: ast.If) -> bool:
+    # `if __name__ == "__main__":` runs only when the file is the script, a module of its own
+    # (`__main__`): what it imports cannot close a cycle through this module.
+    t = node.test
+    return (isinstance(t, ast.Compare) and isinstance(t.left, ast.Name) and t.left.id == "__name__"
+            and any(isinstance(c, ast.Constant) and c.value == "__main__" for c in t.comparators))
+
+
 def imported_names(path: Path, name: str) -> set[str]:
-    """Every module `path` imports at run time, at any depth (not under `if TYPE_CHECKING:`)."""
+    """Every module `path` imports when imported, at any depth (not under `if TYPE_CHECKING:`
+    or `if __name__ == "__main__":`)."""
     tree = ast.parse(path.read_text(), filename=str(path))
     is_package = path.name == "__init__.py"
     out: set[str] = set()
 
     def visit(node: ast.AST) -> None:
-        if isinstance(node, ast.If) and _is_type_checking(node):
+        if isinstance(node, ast.If) and (_is_type_checking(node) or _is_main_guard(node)):
             for child in node.orelse:
                 visit(child)
             return
@@ -100,8 +109,10 @@ def test_a_cycle_is_detected(tmp_path):
     with pytest.raises(graphlib.CycleError):
         tuple(graphlib.TopologicalSorter(graph).static_order())
     src = tmp_path / "m.py"
-    src.write_text("def f():\n    from sweep.execution import scheduler\n")
-    assert "sweep.execution.scheduler" in imported_names(src, "sweep.m")
+    src.write_text("def f():\n    from sweep.execution import scheduler\n"
+                   "if __name__ == '__main__':\n    import sweep.cli\n")
+    names = imported_names(src, "sweep.m")
+    assert "sweep.execution.scheduler" in names and "sweep.cli" not in names
 
 
 def test_model_never_imports_sweep():

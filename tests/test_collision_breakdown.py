@@ -84,7 +84,7 @@ def test_a_step_the_log_collides_on_is_never_counted():
 def test_explain_prints_the_breakdown_of_a_trained_run(tmp_path, monkeypatch, capsys):
     import model.data.cache
     import model.prepare
-    from model.metrics import main
+    from model.collision_breakdown import main
     from model.prepare import PreparedData
     from model.train import train
     from test_train import _cfg

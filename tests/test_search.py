@@ -246,7 +246,17 @@ config = json.loads(db.get_run(run_id)["config_json"])
 with open(events_file, "a") as f:
     f.write(json.dumps({"kind": "start", "run": run_id, "t": time.time()}) + "\n")
 t0 = time.monotonic()
-time.sleep(2.0 * config["lambda_sg"])
+if config["lambda_sg"] >= 1.0:
+    # The long trial trains until two other trials have started (or 120 s pass): with slots
+    # refilled as trials end, the second short trial starts while this one still trains.
+    deadline = time.monotonic() + 120.0
+    while time.monotonic() < deadline:
+        starts = [json.loads(line) for line in open(events_file) if line.strip()]
+        if sum(1 for e in starts if e["kind"] == "start" and e["run"] != run_id) >= 2:
+            break
+        time.sleep(0.05)
+else:
+    time.sleep(2.0 * config["lambda_sg"])
 db.record_evaluation(run_id, "val", 1, {"l2_avg": 1.0 + config["lambda_sg"], "collision_avg": 0.1})
 db.finish(run_id, "completed", train_seconds=time.monotonic() - t0)
 with open(events_file, "a") as f:
@@ -270,7 +280,7 @@ def test_a_finished_trial_frees_its_slot_for_the_next_while_others_train(tmp_pat
     db = ResultsDB(url)
     db.register_sweep(spec, expand(spec))
     study = open_study(spec, url)
-    # Trial 0 is long (6 s); trials 1-3 are short (0.2 s each, and a worker's start-up).
+    # Trial 0 is long (until two others have started); trials 1-3 are short (0.2 s each).
     for lam in (3.0, 0.1, 0.11, 0.12):
         study.enqueue_trial({"target": "scene_graph", "lambda_sg": lam})
     worker = tmp_path / "worker.py"
