@@ -518,3 +518,17 @@ def test_progress_bar_names_target_type(tmp_path, capsys, monkeypatch):
 def test_non_string_text_is_input_error(tmp_path):
     with pytest.raises(InputError, match="text 1"):
         embed_texts_cached(FakeEncoder(), ["ok", 3], tmp_path, progress=False)  # type: ignore[list-item]
+
+
+def test_batches_group_texts_of_equal_token_count_longest_first():
+    """A batch is padded to its longest text: batches follow token counts, not characters."""
+    enc = FakeEncoder(max_tokens=6)  # a word is a token (plus 2 special tokens)
+    texts = ["a b", "longwordsonly", "x y z w v u t", "p q r s", "averyveryverylongword k", "m n o"]
+    batches: list[list[str]] = []
+    real_encode_batch = enc._encode_batch
+    enc._encode_batch = lambda batch: (batches.append(batch), real_encode_batch(batch))[1]
+    enc.batch_size = 2
+    out = enc.encode(texts)
+    # Token counts cut at 6: 4, 3, 6, 6, 4, 5; by characters the order would differ.
+    assert batches == [["x y z w v u t", "p q r s"], ["m n o", "a b"], ["averyveryverylongword k", "longwordsonly"]]
+    np.testing.assert_allclose(out, np.stack([expected_vector(t) for t in texts]), atol=1e-6)
