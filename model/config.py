@@ -126,8 +126,14 @@ class RunConfig:
         return self
 
     @property
-    def is_baseline(self) -> bool:
-        return self.lambda_sg == 0 and self.lambda_temp == 0
+    def uses_alignment(self) -> bool:
+        return uses_alignment(self.target, self.lambda_sg, self.lambda_temp)
+
+
+def uses_alignment(target: str, lambda_sg: float, lambda_temp: float) -> bool:
+    """Whether a run trains the alignment head against a text target: the one place this is
+    decided. A run whose lambdas are all zero is the LAW baseline, whatever target it names."""
+    return target != "none" and (lambda_sg != 0 or lambda_temp != 0)
 
 
 def _to_plain(value: Any) -> Any:

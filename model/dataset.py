@@ -59,29 +59,35 @@ class FramePairDataset(torch.utils.data.Dataset):
                 out[name] = value[0]
         return out
 
-    def batch(self, positions: np.ndarray) -> FramePairBatch:
+    def targets(self, positions: np.ndarray) -> FramePairTargets:
+        """The supervision of the samples at `positions`, without their images."""
         cache = self.cache
         frames = self.frame_indices[np.asarray(positions, dtype=np.int64)]
         target_frames = np.asarray(cache.target_index)[frames]
-        # One read of the memmap for both frames of every pair (neighbours share frames).
-        both = gather_rows(cache.images, np.concatenate([frames, target_frames]))
-        images = torch.from_numpy(both)
-        b = len(frames)
-        z_t = z_next = None
-        if self.embeddings is not None:
-            z_t = torch.from_numpy(gather_rows(self.embeddings, frames).astype(np.float32, copy=False))
-            z_next = torch.from_numpy(gather_rows(self.embeddings, target_frames).astype(np.float32, copy=False))
-        targets = FramePairTargets(
-            command=torch.from_numpy(np.asarray(cache.command)[frames].astype(np.int64)),
-            ego_future=torch.from_numpy(np.asarray(cache.ego_future)[frames].astype(np.float32)),
-            ego_future_mask=torch.from_numpy(np.asarray(cache.ego_future_mask)[frames].astype(bool)),
-            target_command=torch.from_numpy(np.asarray(cache.command)[target_frames].astype(np.int64)),
-            target_ego_future=torch.from_numpy(np.asarray(cache.ego_future)[target_frames].astype(np.float32)),
-            target_ego_future_mask=torch.from_numpy(np.asarray(cache.ego_future_mask)[target_frames].astype(bool)),
-            scene_embedding=z_t,
-            target_scene_embedding=z_next,
+
+        def rows(array: Any, index: np.ndarray, dtype: Any) -> Tensor:
+            return torch.from_numpy(gather_rows(array, index).astype(dtype, copy=False))
+
+        z = self.embeddings
+        return FramePairTargets(
+            command=rows(cache.command, frames, np.int64),
+            ego_future=rows(cache.ego_future, frames, np.float32),
+            ego_future_mask=rows(cache.ego_future_mask, frames, bool),
+            target_command=rows(cache.command, target_frames, np.int64),
+            target_ego_future=rows(cache.ego_future, target_frames, np.float32),
+            target_ego_future_mask=rows(cache.ego_future_mask, target_frames, bool),
+            scene_embedding=None if z is None else rows(z, frames, np.float32),
+            target_scene_embedding=None if z is None else rows(z, target_frames, np.float32),
         )
-        return FramePairBatch(frames, images[:b], images[b:], targets)
+
+    def batch(self, positions: np.ndarray) -> FramePairBatch:
+        positions = np.asarray(positions, dtype=np.int64)
+        frames = self.frame_indices[positions]
+        target_frames = np.asarray(self.cache.target_index)[frames]
+        # One read of the memmap for both frames of every pair (neighbours share frames).
+        images = torch.from_numpy(gather_rows(self.cache.images, np.concatenate([frames, target_frames])))
+        b = len(frames)
+        return FramePairBatch(frames, images[:b], images[b:], self.targets(positions))
 
 
 def frame_images(cache: Any, frames: np.ndarray) -> Tensor:

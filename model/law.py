@@ -452,7 +452,9 @@ def objective_from_latents(
 
     scene_graph = temporal = None
     head = model.alignment_head
-    if head is not None and targets.scene_embedding is not None:
+    if head is not None:  # built for runs that use alignment (RunConfig.uses_alignment)
+        if targets.scene_embedding is None or targets.target_scene_embedding is None:
+            raise ValueError("the model has an alignment head but the batch holds no text embeddings z_t, z_{t+1}")
         scene_graph = cosine_distance(head(visual_latents), targets.scene_embedding)  # L_SG
         temporal = cosine_distance(head(predicted_future_latents), targets.target_scene_embedding)  # L_temp
         # A zero weight leaves its term out, so it reports but never touches the gradient.

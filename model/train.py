@@ -152,11 +152,6 @@ def _check_train_config(t: TrainConfig) -> None:
         raise InputError(f"train.min_lr_ratio: must be in [0, 1], got {t.min_lr_ratio}")
 
 
-def uses_alignment(cfg: RunConfig) -> bool:
-    """A run with a text target and a non-zero weight trains the alignment head."""
-    return cfg.target != "none" and not cfg.is_baseline
-
-
 def loss_weights(cfg: RunConfig) -> LossWeights:
     return LossWeights(
         trajectory=cfg.train.trajectory_weight,
@@ -320,7 +315,7 @@ def evaluate(
     head_outputs: list[tuple[torch.Tensor, torch.Tensor]] = []
     for start in range(0, len(frames), batch_size):
         positions = np.arange(start, min(start + batch_size, len(frames)))
-        targets: FramePairTargets = _targets_only(dataset, positions).to(device)
+        targets: FramePairTargets = dataset.targets(positions).to(device)  # the latents are there already
         v_t, v_next = latents[row_t[positions]], latents[row_next[positions]]
         with autocast:
             terms = objective_from_latents(model, v_t, v_next, targets, weights)
@@ -347,24 +342,6 @@ def evaluate(
         metrics.update(grounding_metrics(p_t, p_next, np.asarray(embeddings)[frames],
                                          np.asarray(embeddings)[target_frames]))
     return metrics
-
-
-def _targets_only(dataset: FramePairDataset, positions: np.ndarray) -> FramePairTargets:
-    # The evaluation has the latents already; only the supervision is read.
-    cache, frames = dataset.cache, dataset.frame_indices[positions]
-    target_frames = np.asarray(cache.target_index)[frames]
-    z = dataset.embeddings
-    as_t = lambda a, idx, dt: torch.from_numpy(np.asarray(a)[idx].astype(dt))  # noqa: E731
-    return FramePairTargets(
-        command=as_t(cache.command, frames, np.int64),
-        ego_future=as_t(cache.ego_future, frames, np.float32),
-        ego_future_mask=as_t(cache.ego_future_mask, frames, bool),
-        target_command=as_t(cache.command, target_frames, np.int64),
-        target_ego_future=as_t(cache.ego_future, target_frames, np.float32),
-        target_ego_future_mask=as_t(cache.ego_future_mask, target_frames, bool),
-        scene_embedding=None if z is None else as_t(z, frames, np.float32),
-        target_scene_embedding=None if z is None else as_t(z, target_frames, np.float32),
-    )
 
 
 # -- training ------------------------------------------------------------------------------
@@ -433,7 +410,7 @@ def train(
 
     data = prepare(cfg, Path(results_dir), progress=progress)
     cache = data.cache
-    aligned = uses_alignment(cfg)
+    aligned = cfg.uses_alignment
     embeddings = data.embeddings_for(cfg.target) if aligned else None
     train_frames = evenly_spaced(cache.indices("train"), cfg.train.max_train_frames)
     val_frames = evenly_spaced(cache.indices("val"), cfg.train.max_val_frames)

@@ -38,7 +38,7 @@ from pydantic import (
 )
 from pydantic_core import PydanticCustomError
 
-from model.config import RunConfig
+from model.config import RunConfig, uses_alignment
 from model.data.cache import data_format_versions
 from model.errors import InputError
 from sweep.execution.protocol import DEFAULT_MAX_ATTEMPTS, DEFAULT_RUNS_PER_GPU, DEFAULT_STALE_AFTER_S
@@ -687,7 +687,7 @@ def canonical_config(d: Mapping[str, Any]) -> dict[str, Any]:
 
 def _canonical_from_complete(out: dict[str, Any]) -> dict[str, Any]:
     """canonical_config for the output of a validated RunConfig's to_dict() (not re-validated)."""
-    if out["lambda_sg"] == 0 and out["lambda_temp"] == 0:
+    if not uses_alignment(out["target"], out["lambda_sg"], out["lambda_temp"]):
         defaults = RunConfig().to_dict()
         out["target"] = "none"
         out["text"] = defaults["text"]
