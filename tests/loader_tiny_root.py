@@ -72,9 +72,15 @@ def ego_pose_c(i: int) -> Pose:
 SCENES = (("scene-a", 8, ego_pose_a, "train"), ("scene-b", 5, ego_pose_b, "val"), ("scene-c", 3, ego_pose_c, None))
 
 
-def write_tiny_root(out: Path, *, scene_lengths: dict[str, int] | None = None) -> Path:
-    """Write the root into `out` (created) and return it."""
+def write_tiny_root(out: Path, *, scene_lengths: dict[str, int] | None = None, version: str = VERSION,
+                    scene_names: dict[str, str] | None = None) -> Path:
+    """Write the root into `out` (created) and return it.
+
+    version / scene_names: the same root as another version with its scenes renamed (e.g. as
+    v1.0-mini with scene-a named like a mini_train scene); a version whose splits the devkit
+    knows (v1.0-mini, v1.0-trainval) gets no splits.json, so only the devkit can split it."""
     out = Path(out)
+    official = version in ("v1.0-mini", "v1.0-trainval")
     tables: dict[str, list[dict]] = {name: [] for name in (
         "category", "attribute", "visibility", "instance", "sensor", "calibrated_sensor",
         "ego_pose", "log", "scene", "sample", "sample_data", "sample_annotation", "map")}
@@ -106,13 +112,14 @@ def write_tiny_root(out: Path, *, scene_lengths: dict[str, int] | None = None) -
     for s, (name, length, pose_fn, split) in enumerate(SCENES):
         length = (scene_lengths or {}).get(name, length)
         scene_token = f"scene-tok-{name}"
+        name = (scene_names or {}).get(name, name)  # tokens and geometry stay those of the scene
         if split:
             splits[split].append(name)
         sample_tokens = [f"sample-{name}-{i}" for i in range(length)]
         for i, token in enumerate(sample_tokens):
             ts = T0_US + s * 100_000_000 + int(i * DT_S * 1e6)
             pose = pose_fn(i)
-            q = pose.quaternion(ROLL_RAD if name == "scene-a" else 0.0)
+            q = pose.quaternion(ROLL_RAD if scene_token == "scene-tok-scene-a" else 0.0)
             ego_token = f"ego-{name}-{i}"
             tables["ego_pose"].append({"token": ego_token, "timestamp": ts, "rotation": list(q.elements),
                                        "translation": [pose.x, pose.y, 0.0]})
@@ -129,7 +136,7 @@ def write_tiny_root(out: Path, *, scene_lengths: dict[str, int] | None = None) -
                     "prev": f"sd-{name}-{i - 1}-{cam}" if i else "",
                     "next": f"sd-{name}-{i + 1}-{cam}" if i + 1 < length else "",
                 })
-            if name == "scene-a":
+            if scene_token == "scene-tok-scene-a":
                 for inst, ann in _scene_a_annotations(i):
                     ann.update(token=f"ann-{inst}-{i}", sample_token=token, instance_token=f"inst-{inst}")
                     anns_by_instance.setdefault(inst, []).append(ann)
@@ -146,11 +153,12 @@ def write_tiny_root(out: Path, *, scene_lengths: dict[str, int] | None = None) -
                                last_annotation_token=anns[-1]["token"])
         tables["instance"].append(instances[inst])
 
-    table_dir = out / VERSION
+    table_dir = out / version
     table_dir.mkdir(parents=True, exist_ok=True)
     for name, rows in tables.items():
         (table_dir / f"{name}.json").write_text(json.dumps(rows))
-    (table_dir / "splits.json").write_text(json.dumps(splits))
+    if not official:
+        (table_dir / "splits.json").write_text(json.dumps(splits))
     return out
 
 

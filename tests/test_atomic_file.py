@@ -36,3 +36,20 @@ def test_the_file_gets_the_permissions_of_a_plain_open(tmp_path: Path, monkeypat
     monkeypatch.setattr(atomic_file, "_UMASK", 0o022)
     write_atomic(path, "# table 2")
     assert stat.S_IMODE(os.stat(path).st_mode) == 0o644
+
+
+def test_a_full_disk_names_the_file_and_leaves_the_old_one(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import errno
+
+    path = write_atomic(tmp_path / "epoch-0002.pt", b"old")
+
+    def full(fd: int) -> None:
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(atomic_file.os, "fsync", full)  # where a full disk shows at the latest
+    with pytest.raises(OSError) as err:
+        write_atomic(path, b"new and longer")
+    assert err.value.errno == errno.ENOSPC and err.value.filename == str(path)
+    assert str(path) in str(err.value) and "No space left on device" in str(err.value)
+    assert path.read_bytes() == b"old"
+    assert [p.name for p in tmp_path.iterdir()] == ["epoch-0002.pt"]

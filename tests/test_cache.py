@@ -337,3 +337,14 @@ def test_nuscenes_mini_loader_and_cache(tmp_path):
     assert cache.images.shape == (404, 6, data.image_height, data.image_width, 3)
     assert cache.ego_future_valid.sum() > 300 and cache.agent_mask.any()
     assert any(b.detection_class == "car" for b in cache.boxes(0))
+
+
+def test_a_mini_root_is_cached_with_the_devkits_mini_splits(tmp_path):
+    # The tiny root written as v1.0-mini, scene-a named like a mini_train scene and scene-b like
+    # a mini_val one (no splits.json): the cache's train and val frames are the devkit's.
+    names = {"scene-a": "scene-0061", "scene-b": "scene-0103", "scene-c": "scene-0001"}
+    root = write_tiny_root(tmp_path / "mini", version="v1.0-mini", scene_names=names)
+    cache = prepare_cache(tiny_config(root, version="v1.0-mini"), tmp_path / "results", progress=False, workers=1)
+    split_scenes = {split: {cache.frame_meta(i)["scene_name"] for i in cache.indices(split)} for split in ("train", "val")}
+    assert split_scenes == {"train": {"scene-0061"}, "val": {"scene-0103"}}
+    assert len(cache.indices("train")) == 8 and len(cache.indices("val")) == 5

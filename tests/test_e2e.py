@@ -38,9 +38,11 @@ def _cli(*args: str) -> list[str]:
 
 
 def _grid(work: Path, filename: str, **changes) -> Path:
-    """The smoke grid with a fast stale timeout (and `changes`), written into `work`."""
+    """The smoke grid with a short stale timeout (and `changes`), written into `work`."""
     g = yaml.safe_load(SMOKE.read_text())
-    g["executor"] = {**g.get("executor", {}), "stale_after_s": 3, "max_attempts": 3}
+    # `sweep run` heartbeats every stale_after_s / 10: a stalled beat on a loaded machine is
+    # far from making a live run look stale.
+    g["executor"] = {**g.get("executor", {}), "stale_after_s": 10, "max_attempts": 3}
     for key, value in changes.items():
         g[key] = value
     path = work / filename

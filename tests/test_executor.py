@@ -17,7 +17,6 @@ from pathlib import Path
 import pytest
 
 from model.errors import InputError
-from sweep.execution import slots as slots_module
 from sweep.execution.launchers import fork_available, signal_group, spawn
 from sweep.execution.protocol import EXIT_CANCELLED
 from sweep.execution.scheduler import PlannedRun, SweepScheduler, SweepSettings, describe_exit
@@ -59,29 +58,51 @@ def test_detect_gpus_respects_cuda_visible_devices():
     assert detect_gpus({"CUDA_VISIBLE_DEVICES": "", "PATH": os.environ["PATH"]}) == []
 
 
+# GPU detection runs in a fresh interpreter: in this one other test modules imported torch at
+# collection, so "torch was not imported" could not fail here. The child prints what it found
+# and whether torch got loaded into it.
+DETECT = """
+import json, sys
+from {module} import detect_gpus
+mod = sys.modules[detect_gpus.__module__]
+driver = json.loads(sys.argv[2])
+if driver is not None:
+    mod._gpu_driver_present = lambda: driver
+gpus = detect_gpus(json.loads(sys.argv[1]))
+print(json.dumps({{"gpus": gpus, "torch": "torch" in sys.modules}}))
+""".format(module=detect_gpus.__module__)
+
+
+def _detect_in_a_fresh_process(env: dict, driver: bool | None = None) -> dict:
+    p = subprocess.run([sys.executable, "-c", DETECT, json.dumps(env), json.dumps(driver)],
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr
+    return json.loads(p.stdout.splitlines()[-1])
+
+
 def test_detect_gpus_uses_nvidia_smi_without_importing_torch(tmp_path):
     smi = tmp_path / "nvidia-smi"
     smi.write_text("#!/bin/sh\n[ \"$1\" = -L ] || exit 9\n"
                    "echo 'GPU 0: Fake A (UUID: GPU-0)'\necho 'GPU 1: Fake B (UUID: GPU-1)'\n")
     smi.chmod(smi.stat().st_mode | stat.S_IEXEC)
     env = {"PATH": f"{tmp_path}:{os.environ['PATH']}"}
-    before = set(sys.modules)
-    assert detect_gpus(env) == ["0", "1"]
-    assert "torch" not in set(sys.modules) - before
+    assert _detect_in_a_fresh_process(env) == {"gpus": ["0", "1"], "torch": False}
 
 
-def test_detect_gpus_without_nvidia_smi_asks_torch_in_a_subprocess_only_with_a_driver(tmp_path, monkeypatch):
-    env = {"PATH": str(tmp_path), "HOME": os.environ.get("HOME", "/tmp")}
-    before = set(sys.modules)
-    monkeypatch.setattr(slots_module, "_gpu_driver_present", lambda: False)
-    t0 = time.perf_counter()
-    assert detect_gpus(env) == []
-    assert time.perf_counter() - t0 < 0.5  # no torch import to find out
-    monkeypatch.setattr(slots_module, "_gpu_driver_present", lambda: True)
-    truth = subprocess.run([sys.executable, "-c", "import torch; print(torch.cuda.device_count())"],
-                           capture_output=True, text=True, check=True, env=env).stdout.split()[-1]
-    assert detect_gpus(env) == [str(i) for i in range(int(truth))]  # torch, asked in a child process
-    assert "torch" not in set(sys.modules) - before
+def test_detect_gpus_without_nvidia_smi_asks_torch_in_a_subprocess_only_with_a_driver(tmp_path):
+    # A stand-in torch on the child's path that sees 3 GPUs and notes each import, so the
+    # answer can only come from asking it, and not asking it shows.
+    fake = tmp_path / "fake" / "torch"
+    fake.mkdir(parents=True)
+    asked = tmp_path / "asked.txt"
+    (fake / "__init__.py").write_text(
+        f"open({str(asked)!r}, 'a').write('asked\\n')\n"
+        "class cuda:\n    @staticmethod\n    def device_count():\n        return 3\n")
+    env = {"PATH": str(tmp_path), "HOME": os.environ.get("HOME", "/tmp"), "PYTHONPATH": str(fake.parent)}
+    assert _detect_in_a_fresh_process(env, driver=False) == {"gpus": [], "torch": False}
+    assert not asked.exists()  # no driver: torch is not asked
+    assert _detect_in_a_fresh_process(env, driver=True) == {"gpus": ["0", "1", "2"], "torch": False}
+    assert asked.read_text() == "asked\n"  # once, in the detector's own child process
 
 
 def test_plan_slots_cpu_one_slot_per_core_capped_by_runs():
@@ -254,7 +275,7 @@ sys.exit(1 if outcome == "failed" else 0)
 FAKE_GRID = """
 name: fake
 seeds: [0, 1]
-executor: {max_attempts: 2, stale_after_s: 2}
+executor: {max_attempts: 2, stale_after_s: 10}  # 20 x the fake sweeps' heartbeat_s
 baseline: base
 tables:
   t:
@@ -478,11 +499,11 @@ def test_stale_run_of_a_dead_host_is_requeued_and_finished(tmp_path):
     assert fs.db.claim(victim, host="gone-host", pid=999999, device="cpu")
     fs.db.heartbeat(victim, pid=999999, progress={"epoch": 1, "epochs": 2})
     t0 = time.monotonic()
-    outcome = fs.scheduler(jobs=2, stale_after_s=1.5).run()
+    outcome = fs.scheduler(jobs=2, stale_after_s=5.0).run()  # 10 x the live runs' heartbeat
     assert outcome.exit_code == 0
     rows = fs.rows()
     assert rows[victim].status == "completed" and rows[victim].attempts == 2
-    assert time.monotonic() - t0 >= 1.5  # it waited for the heartbeat to go stale
+    assert time.monotonic() - t0 >= 5.0  # it waited for the heartbeat to go stale
     assert fs.integrity_ok()
 
 

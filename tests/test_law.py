@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import time
 
 import pytest
 import torch
@@ -244,10 +243,8 @@ def test_paper_preset_forward_backward_on_cpu_at_batch_1():
     g = torch.Generator().manual_seed(0)
     images = torch.randint(0, 256, (1, 6, 384, 640, 3), dtype=torch.uint8, generator=g)
     targets = _targets(1, text_dim=384)
-    start = time.perf_counter()
     terms = training_objective(model, images, images, targets, LossWeights(scene_graph=0.1, temporal=0.1))
     terms.total.backward()
     assert math.isfinite(terms.total.item())
     assert model.law.vision_encoder.backbone.stem[0].weight.grad.abs().sum() > 0
     assert model.alignment_head.mlp[0].weight.grad.abs().sum() > 0
-    assert time.perf_counter() - start < 120

@@ -277,6 +277,38 @@ def test_splits_come_from_splits_json(tiny_root):
     assert scene_splits(nusc) == {"scene-a": "train", "scene-b": "val"}
 
 
+# The official splits: the same root written as v1.0-mini and as v1.0-trainval, its scenes
+# named like scenes of the devkit's mini_train / mini_val and train / val lists (and scene-c
+# like a scene in neither), with no splits.json: only the devkit's lists can split it.
+OFFICIAL = {
+    "v1.0-mini": ({"scene-a": "scene-0061", "scene-b": "scene-0103", "scene-c": "scene-0001"},
+                  {"scene-0061": "train", "scene-0103": "val"}),
+    "v1.0-trainval": ({"scene-a": "scene-0001", "scene-b": "scene-0003", "scene-c": "scene-0077"},
+                      {"scene-0001": "train", "scene-0003": "val"}),
+}
+
+
+@pytest.mark.parametrize("version", sorted(OFFICIAL))
+def test_official_versions_split_by_the_devkits_scene_lists(tmp_path, version, tiny_frames):
+    from nuscenes.utils.splits import create_splits_scenes
+
+    names, expected = OFFICIAL[version]
+    root = write_tiny_root(tmp_path / "root", version=version, scene_names=names)
+    assert not (root / version / "splits.json").exists()
+    nusc = open_nuscenes(root, version)
+    ours = {n: s for n, s in scene_splits(nusc).items() if n in set(names.values())}
+    assert ours == expected
+    official = create_splits_scenes()
+    train, val = ("mini_train", "mini_val") if version == "v1.0-mini" else ("train", "val")
+    assert set(scene_splits(nusc)) == set(official[train]) | set(official[val])
+    frames = load_frames(root, version, progress=False)
+    assert {f.scene_name: f.split for f in frames} == expected  # scene-c's stand-in is in neither list
+    # The scenes are the tiny root's, renamed: the same frames in the same order.
+    renamed = {v: k for k, v in names.items()}
+    assert [(renamed[f.scene_name], f.split, f.index_in_scene, f.timestamp_us) for f in frames] == [
+        (f.scene_name, f.split, f.index_in_scene, f.timestamp_us) for f in tiny_frames]
+
+
 # -- bad input ----------------------------------------------------------------------------
 
 

@@ -233,7 +233,10 @@ def test_worker_side_pruning_reports_to_the_trial(tmp_path: Path) -> None:
 
 
 # --------------------------------------------------------------------------------------------
-# Trials in flight: a fake worker (no training) whose run lasts 2 s per unit of lambda_sg
+# Trials in flight: a fake worker (no training). A long trial (lambda_sg >= 1) holds its slot
+# until the three other trials have started, or 300 s have passed: it ends before the last
+# of them starts only if the short trials did not follow one another in the other slot while
+# it trained. Order is read from the events file's line order (appends), not from clocks.
 # --------------------------------------------------------------------------------------------
 
 SEARCH_FAKE_WORKER = r'''
@@ -243,24 +246,22 @@ from sweep.db import ResultsDB
 url, run_id, events_file = sys.argv[1:4]
 db = ResultsDB(url)
 config = json.loads(db.get_run(run_id)["config_json"])
-with open(events_file, "a") as f:
-    f.write(json.dumps({"kind": "start", "run": run_id, "t": time.time()}) + "\n")
+
+def event(kind):
+    with open(events_file, "a") as f:
+        f.write(json.dumps({"kind": kind, "run": run_id}) + "\n")
+
+event("start")
 t0 = time.monotonic()
-if config["lambda_sg"] >= 1.0:
-    # The long trial trains until two other trials have started (or 120 s pass): with slots
-    # refilled as trials end, the second short trial starts while this one still trains.
-    deadline = time.monotonic() + 120.0
-    while time.monotonic() < deadline:
-        starts = [json.loads(line) for line in open(events_file) if line.strip()]
-        if sum(1 for e in starts if e["kind"] == "start" and e["run"] != run_id) >= 2:
-            break
+if config["lambda_sg"] >= 1:
+    while time.monotonic() - t0 < 300:
+        with open(events_file) as f:
+            if sum(json.loads(ln)["kind"] == "start" for ln in f) >= 4:
+                break
         time.sleep(0.05)
-else:
-    time.sleep(2.0 * config["lambda_sg"])
 db.record_evaluation(run_id, "val", 1, {"l2_avg": 1.0 + config["lambda_sg"], "collision_avg": 0.1})
 db.finish(run_id, "completed", train_seconds=time.monotonic() - t0)
-with open(events_file, "a") as f:
-    f.write(json.dumps({"kind": "end", "run": run_id, "t": time.time()}) + "\n")
+event("end")
 '''
 
 
@@ -280,7 +281,7 @@ def test_a_finished_trial_frees_its_slot_for_the_next_while_others_train(tmp_pat
     db = ResultsDB(url)
     db.register_sweep(spec, expand(spec))
     study = open_study(spec, url)
-    # Trial 0 is long (until two others have started); trials 1-3 are short (0.2 s each).
+    # Trial 0 is long (it waits, see above); trials 1-3 end at once.
     for lam in (3.0, 0.1, 0.11, 0.12):
         study.enqueue_trial({"target": "scene_graph", "lambda_sg": lam})
     worker = tmp_path / "worker.py"
@@ -298,15 +299,14 @@ def test_a_finished_trial_frees_its_slot_for_the_next_while_others_train(tmp_pat
 
     assert [t.state for t in outcome.trials] == ["COMPLETE"] * 4 and outcome.exit_code == 0
     by_lambda = {t.setting.lambda_sg: t.run_ids[0] for t in outcome.trials}
-    times = {}
-    for e in map(json.loads, events.read_text().splitlines()):
-        times.setdefault(e["run"], {})[e["kind"]] = e["t"]
-    long_run = times[by_lambda[3.0]]
+    order = {}
+    for i, e in enumerate(map(json.loads, events.read_text().splitlines())):
+        order.setdefault(e["run"], {})[e["kind"]] = i
+    long_run = order[by_lambda[3.0]]
     # Trial 2 was asked when trial 1 ended, not when the long trial 0 did (as a batch of two
     # would have it): it ran in the freed slot while trial 0 was still training.
-    short = [times[by_lambda[lam]] for lam in (0.1, 0.11, 0.12)]
-    assert short[0]["end"] < short[1]["start"] < long_run["end"]
-    assert short[1]["end"] <= short[2]["start"]  # one slot for the short trials, one after another
+    short = [order[by_lambda[lam]] for lam in (0.1, 0.11, 0.12)]
+    assert short[0]["end"] < short[1]["start"] < short[1]["end"] < short[2]["start"] < long_run["end"]
     told = optuna.load_study(study_name=spec.search.study, storage=url).trials
     assert sorted(t.value for t in told) == pytest.approx([1.1, 1.11, 1.12, 4.0])
 
@@ -400,17 +400,46 @@ def test_search_warm_started_from_the_finished_smoke_grid(shared: Path, tmp_path
     again = json.loads(_ok(env.run("search", str(grid), "--json")).stdout)
     assert again["trained"] == [] and again["warm_started"] == [] and len(env.study("smoke-search").trials) == 10
 
-    # The two best settings with the grid's seeds, as a table of the smoke sweep.
+    # The two best settings with every seed of the grid, as a table of the smoke sweep. The
+    # grid gains seed 4 for this: the search trained seed 3 only, so confirming trains each
+    # chosen setting (and the baseline) anew on seed 4.
+    _smoke(grid, seeds=[3, 4], search=search)
     conf = json.loads(_ok(env.run("search", str(grid), "--confirm", "2", "--json")).stdout)
-    assert conf["confirm"] is not None
-    rows = env.query("SELECT row_label, row_index, run_id FROM memberships WHERE sweep = 'smoke' AND table_name = ? "
-                     "ORDER BY row_index", CONFIRM_TABLE)
+    assert conf["confirm"] is not None and conf["trials"] == []  # the study was complete: no new trial
+    # The two ends of the Pareto front of (L2, collision), read from the trials' values here.
+    done = [t for t in env.study("smoke-search").get_trials() if t.state == optuna.trial.TrialState.COMPLETE]
+
+    def setting_of(t) -> tuple:
+        cfg = json.loads(env.query("SELECT config_json FROM runs WHERE id = ?", t.user_attrs["run_ids"][0])[0][0])
+        return cfg["target"], cfg["lambda_sg"], cfg["lambda_temp"]
+
+    ends = [min(done, key=lambda t: (t.values[0], t.values[1], t.number)),
+            min(done, key=lambda t: (t.values[1], t.values[0], -t.number))]
+    expected = {setting_of(t) for t in ends}
+    rows = env.query("SELECT m.row_label, m.row_index, r.seed, r.status, r.config_json, r.id FROM memberships m "
+                     "JOIN runs r ON r.id = m.run_id WHERE m.sweep = 'smoke' AND m.table_name = ? "
+                     "ORDER BY m.row_index, r.seed", CONFIRM_TABLE)
+    by_row: dict[str, list] = {}
+    for label, index, seed, status, config_json, rid in rows:
+        cfg = json.loads(config_json)
+        by_row.setdefault(label, []).append((index, seed, status, (cfg["target"], cfg["lambda_sg"], cfg["lambda_temp"]),
+                                             rid))
     assert rows[0][0] == "LAW" and rows[0][1] == 0
-    assert len({r[0] for r in rows}) in (2, 3)  # the baseline and up to two settings (one may be the baseline)
+    confirmed = {v[0][3] for label, v in by_row.items() if label != "LAW"}
+    assert confirmed == expected  # (a baseline end is a row of its own, on the LAW row's runs)
+    for label, v in by_row.items():
+        assert [seed for _, seed, _, _, _ in v] == [3, 4] and {st for _, _, st, _, _ in v} == {"completed"}, label
+    new_seed_runs = {rid for v in by_row.values() for _, seed, _, _, rid in v if seed == 4}
+    assert set(conf["confirm"]["trained"]) == new_seed_runs  # seed 4 trained now, seed 3 reused
     from sweep.report.tables import report_tables
 
     tables = {t.name: t for t in report_tables(ResultsDB(env.url), "smoke")}
-    assert CONFIRM_TABLE in tables and "LAW" in list(tables[CONFIRM_TABLE].rows.index)
+    table = tables[CONFIRM_TABLE]
+    assert list(table.rows.index) == list(by_row)
+    for label, v in by_row.items():
+        assert int(table.rows.at[label, "n_completed"]) == 2
+        both = [_last_val(env, rid, "l2_avg") for _, _, _, _, rid in v]
+        assert table.mean.at[label, "l2_avg"] == pytest.approx(sum(both) / 2)
 
     from sweep.report.search import write_search_report
 
