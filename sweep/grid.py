@@ -434,6 +434,8 @@ class _Search(_Schema):
     n_trials: Annotated[int, Field(ge=1, le=100_000)] = 20
     n_parallel: Annotated[int, Field(ge=1, le=4096)] = 1
     seeds: SeedsField | None = None
+    # Seeds of `--confirm`; default: as many as the grid has, none of them a search seed.
+    confirm_seeds: SeedsField | None = None
     sampler_seed: Seed = 0
     warm_start: bool = True
 
@@ -526,6 +528,19 @@ class SearchSpec:
     pruner_startup_trials: int = 5
     pruner_warmup_epochs: int = 0
     prune_above: float | None = None
+    confirm_seeds: tuple[int, ...] = ()  # `--confirm` trains the chosen settings and the baseline on these
+
+
+def unseen_seeds(grid_seeds: tuple[int, ...], search_seeds: tuple[int, ...]) -> tuple[int, ...]:
+    """As many seeds as the grid has, none of them one the search chose its settings on: the
+    grid's other seeds, then the next integers above every seed in use. Confirming on a seed
+    the search saw would reuse the run that made the setting look best, an optimistic number."""
+    out = [s for s in grid_seeds if s not in search_seeds]
+    nxt = max((*grid_seeds, *search_seeds), default=-1) + 1
+    while len(out) < len(grid_seeds):
+        out.append(nxt)
+        nxt += 1
+    return tuple(out)
 
 
 @dataclass(frozen=True)
@@ -601,6 +616,7 @@ class SweepSpec:
                 out[k] = v if isinstance(v, float) else dict(v.__dict__)
             out["targets"] = list(s.targets)
             out["seeds"] = list(s.seeds)
+            out["confirm_seeds"] = list(s.confirm_seeds)
             return out
 
         return {
@@ -916,6 +932,7 @@ def _build(g: _GridFile, source: _Source, errors: _Errors, path: Path | None, sh
         def rng(v: _Range | float) -> SearchRange | float:
             return v if isinstance(v, float) else SearchRange(v.low, v.high, v.log, v.step, v.zero)
 
+        search_seeds = _seeds(s.seeds, ("search", "seeds"), errors) if s.seeds is not None else seeds[:1]
         search = SearchSpec(
             study=s.study or f"{g.name}-search",
             targets=tuple(s.targets),
@@ -929,7 +946,9 @@ def _build(g: _GridFile, source: _Source, errors: _Errors, path: Path | None, sh
             prune_above=s.prune_above,
             n_trials=s.n_trials,
             n_parallel=s.n_parallel,
-            seeds=_seeds(s.seeds, ("search", "seeds"), errors) if s.seeds is not None else seeds[:1],
+            seeds=search_seeds,
+            confirm_seeds=(_seeds(s.confirm_seeds, ("search", "confirm_seeds"), errors) if s.confirm_seeds is not None
+                           else unseen_seeds(seeds, search_seeds)),
             sampler_seed=s.sampler_seed,
             warm_start=s.warm_start,
         )

@@ -366,3 +366,19 @@ def test_spec_to_dict_is_json() -> None:
     assert [t["name"] for t in d["tables"]] == ["table1", "table2", "grounding"]
     assert d["tables"][1]["rows"][6]["group"] == "temporal"
     assert len(spec.sha256) == 64
+
+
+def test_search_confirms_on_seeds_it_never_saw_by_default() -> None:
+    from sweep.grid import unseen_seeds
+
+    assert unseen_seeds((0, 1, 2), (0,)) == (1, 2, 3)
+    assert unseen_seeds((0, 1, 2), (0, 1, 2)) == (3, 4, 5)
+    assert unseen_seeds((5, 7), (1,)) == (5, 7)
+    spec = load_grid_text(GRID_A + "search: {seeds: [0]}\n")
+    assert spec.search.seeds == (0,) and spec.search.confirm_seeds == (1, 2)
+    assert not set(spec.search.confirm_seeds) & set(spec.search.seeds)
+    chosen = load_grid_text(GRID_A + "search: {seeds: [0], confirm_seeds: [0, 9]}\n")
+    assert chosen.search.confirm_seeds == (0, 9)
+    assert chosen.to_dict()["search"]["confirm_seeds"] == [0, 9]
+    with pytest.raises(InputError, match="confirm_seeds"):
+        load_grid_text(GRID_A + "search: {confirm_seeds: [1, 1]}\n")

@@ -400,9 +400,10 @@ def test_search_warm_started_from_the_finished_smoke_grid(shared: Path, tmp_path
     again = json.loads(_ok(env.run("search", str(grid), "--json")).stdout)
     assert again["trained"] == [] and again["warm_started"] == [] and len(env.study("smoke-search").trials) == 10
 
-    # The two best settings with every seed of the grid, as a table of the smoke sweep. The
-    # grid gains seed 4 for this: the search trained seed 3 only, so confirming trains each
-    # chosen setting (and the baseline) anew on seed 4.
+    # The two best settings on seeds the search never saw, as a table of the smoke sweep. The
+    # grid gains seed 4 for this; the search trained seed 3, so by default confirming trains
+    # each chosen setting and the baseline anew on the grid's other seed, 4, and on 5 (as many
+    # seeds as the grid has): no trial's run, which made its setting look best, is reused.
     _smoke(grid, seeds=[3, 4], search=search)
     conf = json.loads(_ok(env.run("search", str(grid), "--confirm", "2", "--json")).stdout)
     assert conf["confirm"] is not None and conf["trials"] == []  # the study was complete: no new trial
@@ -428,9 +429,10 @@ def test_search_warm_started_from_the_finished_smoke_grid(shared: Path, tmp_path
     confirmed = {v[0][3] for label, v in by_row.items() if label != "LAW"}
     assert confirmed == expected  # (a baseline end is a row of its own, on the LAW row's runs)
     for label, v in by_row.items():
-        assert [seed for _, seed, _, _, _ in v] == [3, 4] and {st for _, _, st, _, _ in v} == {"completed"}, label
-    new_seed_runs = {rid for v in by_row.values() for _, seed, _, _, rid in v if seed == 4}
-    assert set(conf["confirm"]["trained"]) == new_seed_runs  # seed 4 trained now, seed 3 reused
+        assert [seed for _, seed, _, _, _ in v] == [4, 5] and {st for _, _, st, _, _ in v} == {"completed"}, label
+    confirm_runs = {rid for v in by_row.values() for _, _, _, _, rid in v}
+    assert set(conf["confirm"]["trained"]) == confirm_runs  # all trained now: none of them a trial's run
+    assert not confirm_runs & {rid for t in done for rid in t.user_attrs["run_ids"]}
     from sweep.report.tables import report_tables
 
     tables = {t.name: t for t in report_tables(ResultsDB(env.url), "smoke")}

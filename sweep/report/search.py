@@ -58,6 +58,7 @@ def search_summary(db: Any, sweep: str) -> SearchSummary | None:
     if not s:
         return None
     search = SearchSpec(**{**s, "targets": tuple(s["targets"]), "seeds": tuple(s["seeds"]),
+                           "confirm_seeds": tuple(s.get("confirm_seeds", ())),
                            **{k: (SearchRange(**v) if isinstance(v, dict) else float(v))
                               for k in ("lambda_sg", "lambda_temp") for v in [s[k]]}})
     try:

@@ -38,7 +38,7 @@ if TYPE_CHECKING:
     from sweep.db import ResultsDB
 
 TRIALS_TABLE = "trials"  # the study's sweep: one row per trial
-CONFIRM_TABLE = "search_confirm"  # the grid's sweep: the best settings with the grid's seeds
+CONFIRM_TABLE = "search_confirm"  # the grid's sweep: the best settings on seeds the search never saw
 
 
 # --------------------------------------------------------------------------------------------
@@ -393,15 +393,17 @@ class Search:
     # --- confirmation
 
     def confirm(self, study: "optuna.Study", k: int) -> SweepOutcome:
-        """Train the k best settings with every seed of the grid, as table search_confirm of
-        the grid's sweep (with the baseline as its first row), so the report sets them
-        against the baseline like any other row."""
+        """Train the k best settings and the baseline on the confirmation seeds (by default
+        seeds the search never saw: a search seed's run is the one that made its setting look
+        best), as table search_confirm of the grid's sweep (the baseline its first row), so
+        the report sets them against the baseline like any other row."""
         chosen = best_settings(study, self.search, k)
         if not chosen:
             raise InputError(f"study {self.search.study!r} has no completed trial to confirm")
         base_cfg = self.spec.baseline_config
         base_runs = []
-        for seed in self.spec.seeds:
+        seeds = self.search.confirm_seeds or self.spec.seeds
+        for seed in seeds:
             cfg = copy.deepcopy(base_cfg)
             cfg["seed"] = seed
             base_runs.append(RunSpec(id=run_id_for(cfg), config=cfg, seed=seed))
@@ -410,12 +412,12 @@ class Search:
         labels: dict[str, str] = {r.id: f"{CONFIRM_TABLE}: {self.spec.baseline}" for r in base_runs}
         for i, (setting, numbers) in enumerate(chosen, start=1):
             label = f"{setting.label()} (trial {numbers[0]})"
-            for r in setting_runs(self.spec, setting, self.spec.seeds):
+            for r in setting_runs(self.spec, setting, seeds):
                 rows.append((r, [Membership(CONFIRM_TABLE, label, i, None)]))
                 labels.setdefault(r.id, f"{CONFIRM_TABLE}: {label}")
         self.db.add_runs(self.spec.name, rows, replace_table=CONFIRM_TABLE)
         all_runs = list({r.id: r for r, _ in rows}.values())
-        self.note(f"confirming {len(chosen)} setting(s) with seeds {', '.join(map(str, self.spec.seeds))} "
+        self.note(f"confirming {len(chosen)} setting(s) with seeds {', '.join(map(str, seeds))} "
                   f"as table {CONFIRM_TABLE!r} of sweep {self.spec.name!r}")
         return self._schedule(self.spec.name, [PlannedRun(id=r.id, config=r.config, seed=r.seed, labels=(labels[r.id],))
                                                for r in all_runs])
