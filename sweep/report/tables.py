@@ -143,11 +143,16 @@ def load_spec(db: Any, sweep: str) -> dict[str, Any]:
     return spec
 
 
-def last_val_metrics(metrics: pd.DataFrame) -> dict[str, dict[str, float | None]]:
-    """run_id -> {metric key: value} from each run's last validation epoch (None: not finite)."""
+def last_val_metrics(metrics: pd.DataFrame, *, scalars: bool = False) -> dict[str, dict[str, float | None]]:
+    """run_id -> {metric key: value} from each run's last validation epoch (None: not finite).
+
+    The planning metrics (l2_1s ... collision_avg); with scalars=True the metrics stored
+    without a horizon instead (loss terms, grounding diagnostics), by name.
+    """
     if metrics is None or len(metrics) == 0:
         return {}
-    val = metrics[(metrics["split"] == VAL_SPLIT) & (metrics["horizon"] != "")]
+    horizon_less = metrics["horizon"] == ""
+    val = metrics[(metrics["split"] == VAL_SPLIT) & (horizon_less if scalars else ~horizon_less)]
     if len(val) == 0:
         return {}
     last = val.groupby("run_id")["epoch"].transform("max")
@@ -155,7 +160,7 @@ def last_val_metrics(metrics: pd.DataFrame) -> dict[str, dict[str, float | None]
     out: dict[str, dict[str, float | None]] = {}
     for rid, name, horizon, value in zip(val["run_id"], val["name"], val["horizon"], val["value"]):
         v = None if value is None or pd.isna(value) else float(value)
-        out.setdefault(str(rid), {})[f"{name}_{horizon}"] = v
+        out.setdefault(str(rid), {})[f"{name}_{horizon}" if horizon else str(name)] = v
     return out
 
 
@@ -186,7 +191,7 @@ def report_tables(db: Any, sweep: str, *, test: str = "ttest", alpha: float = 0.
     values = last_val_metrics(db.metrics(completed)) if completed else {}
     paper = paper_values_for(spec.get("paper"))
 
-    tables = _table_rows(spec, mem)
+    tables = table_rows(spec, mem)
     baseline = spec.get("baseline")
     base_setting = _baseline_setting(spec, baseline)
     base_runs, base_table = _baseline_runs(tables, baseline, base_setting)
@@ -200,7 +205,7 @@ def report_tables(db: Any, sweep: str, *, test: str = "ttest", alpha: float = 0.
     return out
 
 
-def _table_rows(spec: Mapping[str, Any], mem: pd.DataFrame) -> list[tuple[str, dict[str, Any], list[_Row]]]:
+def table_rows(spec: Mapping[str, Any], mem: pd.DataFrame) -> list[tuple[str, dict[str, Any], list[_Row]]]:
     """(table name, spec entry, rows with their runs) for every table."""
     by_table: dict[str, dict[str, list[tuple[int, str, str, int, str | None]]]] = {}
     if mem is not None and len(mem):

@@ -2,7 +2,7 @@
 
     write_report(db, "paper-relational-grounding", Path("report"))
     # -> report/paper-relational-grounding/{tables.tex, table1.tex, table2.tex, tables.md,
-    #    tables.csv, values.csv, table1_lambda.png, table2_lambda.png}
+    #    tables.csv, values.csv, grounding.{csv,md,tex}, table1_lambda.png, table2_lambda.png}
 
 The numbers come from report_tables (sweep/report/tables.py); LaTeX, Markdown and the figures
 from their own modules. Every file is written to a temporary name in its folder and renamed
@@ -26,6 +26,8 @@ from rich.text import Text
 from model.atomic_file import atomic_open, write_atomic
 from model.errors import InputError
 from sweep.report.figures import lambda_figure, lambda_series
+from sweep.report.grounding import CSV_NAME as GROUNDING_CSV, MD_NAME as GROUNDING_MD, TEX_NAME as GROUNDING_TEX
+from sweep.report.grounding import grounding_outputs
 from sweep.report.latex import document_tex, table_tex
 from sweep.report.paths import safe_name, sweep_folder
 from sweep.report.layout import MISSING, build_layout, caption, cell, paper_cell, stub_value
@@ -44,7 +46,8 @@ __all__ = ["FORMATS", "TableResult", "report_tables", "write_report", "render_su
 
 def _file_names(tables: Sequence[TableResult]) -> dict[str, str]:
     """Table name -> file stem, unique after sanitising (and never one of the fixed files)."""
-    taken = {Path(n).stem for n in (LATEX_DOCUMENT, MARKDOWN_DOCUMENT, CSV_TABLES, CSV_VALUES)}
+    taken = {Path(n).stem for n in (LATEX_DOCUMENT, MARKDOWN_DOCUMENT, CSV_TABLES, CSV_VALUES,
+                                    GROUNDING_CSV, GROUNDING_MD, GROUNDING_TEX)}
     out: dict[str, str] = {}
     for t in tables:
         stem = safe_name(t.name, what="table name").replace(".", "-")
@@ -68,7 +71,8 @@ def write_report(db: Any, sweep: str, out_dir: Path, *, formats: Iterable[str] =
 
     formats: any of "latex" (one .tex per table and the standalone tables.tex), "markdown"
     (tables.md), "csv" (tables.csv: one row per table row x metric; values.csv: one row per
-    run x metric). figures: <table>_lambda.png for tables whose rows vary a loss weight.
+    run x metric); each also writes the grounding table (grounding.tex / .md / .csv: retrieval
+    and L_SG against its floor for every row with an alignment head). figures: <table>_lambda.png for tables whose rows vary a loss weight.
     test / alpha: the paired test against the baseline ("ttest" or "wilcoxon") and its level.
     Unless quiet, the first table is printed to `console` (stdout by default).
     """
@@ -93,11 +97,15 @@ def write_report(db: Any, sweep: str, out_dir: Path, *, formats: Iterable[str] =
 
     description = spec.get("description")
     header_notes = _header_notes(spec, tables)
+    grounding = grounding_outputs(db, sweep, wanted)
+    for name, content in grounding.items():
+        written.append(write_atomic(folder / name, content))
     if "latex" in wanted:
         inputs = []
         for t in tables:
             written.append(write_atomic(folder / f"{stems[t.name]}.tex", table_tex(t)))
             inputs.append(f"{stems[t.name]}.tex")
+        inputs.append(GROUNDING_TEX)
         written.append(write_atomic(folder / LATEX_DOCUMENT, document_tex(sweep, description, inputs, header_notes)))
     if "markdown" in wanted:
         parts = [table_md(t, figure=figure_files.get(t.name)) for t in tables]
