@@ -326,6 +326,8 @@ def report(
     figures: Annotated[bool, typer.Option("--figures/--no-figures", help="metric-vs-lambda figures")] = True,
     test: Annotated[str, typer.Option("--test", help="paired test against the baseline: ttest or wilcoxon")] = "ttest",
     alpha: Annotated[float, typer.Option("--alpha", min=0.0, max=1.0, help="significance level")] = 0.05,
+    adjust: Annotated[str, typer.Option("--adjust", help="multiple-comparison adjustment over each table's tests: "
+                                        "holm (family-wise), bh (false discovery rate) or none")] = "holm",
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="do not print the main table")] = False,
     results_dir: Annotated[Path, typer.Option("--results-dir", help="where the default database lives")] = DEFAULT_RESULTS_DIR,
 ) -> None:
@@ -340,7 +342,7 @@ def report(
         from sweep.report.writer import write_report
 
         paths = write_report(database, choice.name, out, formats=formats, figures=figures, test=test, alpha=alpha,
-                             console=console, quiet=quiet)
+                             adjust=adjust, console=console, quiet=quiet)
     except InputError as exc:
         raise fail(str(exc)) from None
     for p in paths:
@@ -352,7 +354,7 @@ def search(
     grid: Annotated[Path, typer.Argument(help="the grid YAML file (its `search:` block)")],
     trials: Annotated[Optional[int], typer.Option("--trials", "-n", min=0, help="search trials the study should hold (default: search.n_trials); a rerun continues to N")] = None,
     parallel: Annotated[Optional[int], typer.Option("--parallel", "-p", min=1, help="trials at a time (default: search.n_parallel; at most the executor's slots)")] = None,
-    confirm: Annotated[Optional[int], typer.Option("--confirm", min=1, help="then train the K best settings with every grid seed, as table search_confirm of the sweep")] = None,
+    confirm: Annotated[Optional[int], typer.Option("--confirm", min=1, help="then train the K best settings and the baseline on search.confirm_seeds (default: seeds the search never saw), as table search_confirm of the sweep")] = None,
     db: Annotated[Optional[str], typer.Option("--db", help=f"results database URL, which also holds the Optuna study (default: ${DB_ENV} or sqlite:///<results-dir>/results.db)")] = None,
     jobs: Annotated[Optional[int], typer.Option("--jobs", "-j", min=1, help="executor slots (default: the grid's executor.jobs, else one per GPU or CPU core)")] = None,
     results_dir: Annotated[Path, typer.Option("--results-dir", help="where runs, data and caches go")] = DEFAULT_RESULTS_DIR,

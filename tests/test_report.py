@@ -142,8 +142,11 @@ def test_mean_std_delta_from_last_val_epoch(sweep_db):
 def test_best_value_per_column_is_bold(sweep_db):
     db, spec, _ = sweep_db
     main = _table(report_tables(db, spec.name), "main")
-    # Lowest l2_avg mean: Partial (0.70, one seed); lowest collision: Partial too (0.05).
-    assert main.best["l2_avg"].tolist() == [label == "Partial #1 λ_x" for label in main.labels]
+    # Lowest l2_avg mean: Partial (0.70), but over one seed, which never takes the bold; of the
+    # rows with 2 or more seeds, Scene Graph (0.90).
+    assert main.n.at["Partial #1 λ_x", "l2_avg"] == 1
+    assert main.best["l2_avg"].tolist() == [label == "Scene Graph" for label in main.labels]
+    assert not main.best.loc["Partial #1 λ_x"].any()
     abl = _table(report_tables(db, spec.name), "ablation")
     assert abl.best["l2_avg"].tolist() == [label == "sg=0.10 temp=0.00" for label in abl.labels]
     assert abl.best["collision_avg"].sum() == 1 and abl.best.at["sg=0.10 temp=0.00", "collision_avg"]
@@ -254,11 +257,11 @@ def test_write_report_all_formats_inside_the_sweep_folder(sweep_db, tmp_path: Pa
     folder = out / spec.name
     names = {p.name for p in paths}
     assert {"tables.tex", "main.tex", "ablation.tex", "tables.md", "tables.csv", "values.csv",
-            "main_lambda.png", "ablation_lambda.png"} <= names
+            "main_lambda.png", "ablation_lambda.png", "grounding.csv", "grounding.md", "grounding.tex"} <= names
     assert all(p.parent == folder and p.is_file() for p in paths)
     assert not [p for p in folder.iterdir() if p.name.endswith(".tmp")]
     only_md = write_report(db, spec.name, tmp_path / "md", formats=("markdown",), figures=False, quiet=True)
-    assert [p.name for p in only_md] == ["tables.md"]
+    assert sorted(p.name for p in only_md) == ["grounding.md", "tables.md"]
     with pytest.raises(InputError, match="unknown report format"):
         write_report(db, spec.name, out, formats=("pdf",), quiet=True)
 
@@ -271,11 +274,12 @@ def test_markdown_content(sweep_db, tmp_path: Path):
     cells = [c.strip() for c in line.strip("|").split("|")]
     assert cells[1] == "3"
     l2_avg = cells[2 + METRIC_KEYS.index("l2_avg")]
-    assert l2_avg.startswith("0.900 ± 0.105") and "†" in l2_avg and "(−18.2%)" in l2_avg
+    # The best printed mean among rows with 2 or more seeds (Partial's 0.700 is one seed).
+    assert l2_avg.startswith("**0.900 ± 0.105**") and "†" in l2_avg and "(−18.2%)" in l2_avg
     noisy = next(ln for ln in md.splitlines() if ln.startswith("| Noisy |"))
     assert "†" not in noisy
     partial = next(ln for ln in md.splitlines() if ln.startswith("| Partial \\#1 λ\\_x |"))
-    assert "| 1/3 |" in partial and "**0.700**" in partial and "seed 2 (running)" in partial
+    assert "| 1/3 |" in partial and "0.700" in partial and "**" not in partial and "seed 2 (running)" in partial
     pending = next(ln for ln in md.splitlines() if ln.startswith("| Pending |"))
     assert pending.count("—") == len(METRIC_KEYS) and "no completed run" in pending
     assert "| *temporal* |" in md and "| *current-state* |" in md
@@ -335,7 +339,7 @@ def test_latex_compiles_with_pdflatex(sweep_db, tmp_path: Path):
     assert r"\input{main.tex}" in tex and r"\input{ablation.tex}" in tex
     main = (folder / "main.tex").read_text()
     assert r"Partial \#1 $\lambda$\_x" in main and r"50\% \& more" in main
-    assert r"\textbf{0.700}" in main and r"$^{\dagger}$" in main and "\\toprule" in main
+    assert r"\textbf{0.900" in main and r"\textbf{0.700}" not in main and r"$^{\dagger}$" in main and "\\toprule" in main
     res = _pdflatex(folder)
     assert res.returncode == 0, res.stdout[-3000:]
     assert (folder / "tables.pdf").stat().st_size > 1000

@@ -15,7 +15,7 @@ from typing import Any, Literal
 
 import pandas as pd
 
-from sweep.report.tables import DECIMALS, TableResult
+from sweep.report.tables import DECIMALS, TableResult, printed
 
 MISSING = "—"
 PAPER_HEADING = "Published (paper, nuScenes val)"
@@ -147,7 +147,7 @@ def _paper_rows(t: TableResult) -> list[str]:
 def fmt(v: Any, decimals: int = DECIMALS) -> str:
     if v is None or (isinstance(v, float) and not math.isfinite(v)) or pd.isna(v):
         return MISSING
-    return f"{float(v):.{decimals}f}"
+    return printed(v, decimals)
 
 
 def fmt_lambda(v: Any) -> str:

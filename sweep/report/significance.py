@@ -9,6 +9,7 @@ two matched seeds no test is made, and the result says why instead of giving a p
 
 from __future__ import annotations
 
+import functools
 import math
 import warnings
 from collections.abc import Mapping, Sequence
@@ -184,7 +185,9 @@ def paired_t_power(effect: float, sd_difference: float, n: int, alpha: float = 0
     df = n - 1
     ncp = abs(effect) / (sd_difference / math.sqrt(n))
     critical = stats.t.ppf(1.0 - alpha / 2.0, df)
-    return float(stats.nct.sf(critical, df, ncp) + stats.nct.cdf(-critical, df, ncp))
+    # The lower tail P(T < -c) as P(-T > c), the noncentrality negated: scipy's nct.cdf gives
+    # NaN for some large ncp at df = 1, its sf does not.
+    return float(stats.nct.sf(critical, df, ncp) + stats.nct.sf(critical, df, -ncp))
 
 
 def seeds_for_power(effect: float, sd_difference: float, alpha: float = 0.05, power: float = 0.8,
@@ -199,12 +202,17 @@ def seeds_for_power(effect: float, sd_difference: float, alpha: float = 0.05, po
 def minimum_detectable_effect(sd_difference: float, n: int, alpha: float = 0.05, power: float = 0.8) -> float | None:
     """The smallest true mean difference the paired t-test over n seeds finds with `power`,
     for differences of standard deviation `sd_difference`; None below MIN_MATCHED seeds or
-    without a finite positive spread."""
-    from scipy.optimize import brentq
-
+    without a finite positive spread. It is sd_difference times a factor of (n, alpha, power)."""
     if n < MIN_MATCHED or not (math.isfinite(sd_difference) and sd_difference > 0):
         return None
-    hi = sd_difference
-    while paired_t_power(hi, sd_difference, n, alpha) < power:
+    return sd_difference * _detectable_in_sds(n, alpha, power)
+
+
+@functools.lru_cache(maxsize=256)
+def _detectable_in_sds(n: int, alpha: float, power: float) -> float:
+    from scipy.optimize import brentq
+
+    hi = 1.0
+    while paired_t_power(hi, 1.0, n, alpha) < power:
         hi *= 2.0
-    return float(brentq(lambda e: paired_t_power(e, sd_difference, n, alpha) - power, 0.0, hi, xtol=1e-12 * hi))
+    return float(brentq(lambda e: paired_t_power(e, 1.0, n, alpha) - power, 0.0, hi, xtol=1e-12))

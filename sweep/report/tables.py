@@ -23,7 +23,16 @@ import pandas as pd
 from model.errors import InputError
 from model.metrics import METRIC_KEYS
 from sweep.report.paper import PAPER_CAVEAT, PaperValues, paper_values_for
-from sweep.report.significance import TEST_DESCRIPTIONS, check_test, min_wilcoxon_p, paired_test
+from sweep.report.significance import (
+    ADJUSTMENT_DESCRIPTIONS,
+    TEST_DESCRIPTIONS,
+    adjust_p_values,
+    check_adjustment,
+    check_test,
+    min_wilcoxon_p,
+    minimum_detectable_effect,
+    paired_test,
+)
 
 VAL_SPLIT = "val"
 HORIZON_METRICS: tuple[str, ...] = tuple(METRIC_KEYS)
@@ -32,6 +41,13 @@ LAYOUTS: tuple[str, ...] = ("horizons", "ablation")
 # Values are printed with the paper's three decimals; "best" is decided on what is printed,
 # so two rows that read the same are both bold.
 DECIMALS = 3
+# The power at which the report gives each comparison's smallest detectable effect.
+POWER = 0.8
+
+
+def printed(v: float, decimals: int = DECIMALS) -> str:
+    """A value as the tables print it (bold is decided on this)."""
+    return f"{float(v):.{decimals}f}"
 
 
 @dataclass(frozen=True)
@@ -51,11 +67,11 @@ class TableResult:
     mean: pd.DataFrame
     std: pd.DataFrame
     n: pd.DataFrame  # seeds with a value (int)
-    delta_pct: pd.DataFrame  # 100 * (mean - baseline mean) / baseline mean
-    p_value: pd.DataFrame  # NaN: no test (baseline row, < 2 matched seeds, no baseline)
+    delta_pct: pd.DataFrame  # 100 * mean(row - baseline) / mean(baseline) over the matched seeds
+    p_value: pd.DataFrame  # raw; NaN: no test (baseline row, < 2 matched seeds, no baseline)
     n_matched: pd.DataFrame  # seeds the test paired (int)
-    significant: pd.DataFrame  # bool
-    best: pd.DataFrame  # bool: the lowest printed mean of its column
+    significant: pd.DataFrame  # bool: the adjusted p-value below alpha
+    best: pd.DataFrame  # bool: the lowest printed mean of its column among rows with >= 2 seeds
     values: pd.DataFrame  # long: row, seed, run_id, status, metric, value (completed runs only)
     test: str
     alpha: float
@@ -63,6 +79,11 @@ class TableResult:
     paper_caption: str | None
     baseline_summary: pd.DataFrame | None  # rows mean, std, n of the baseline's values; None: no baseline runs
     notes: tuple[str, ...] = field(default=())
+    adjustment: str = "holm"  # across the table's rows x metrics (significance.ADJUSTMENTS)
+    p_adjusted: pd.DataFrame | None = None  # NaN where p_value is
+    delta_pct_all: pd.DataFrame | None = None  # the row's mean over all its seeds against the baseline's over all of its
+    mde: pd.DataFrame | None = None  # smallest true difference the test finds with POWER (metric units)
+    mde_pct: pd.DataFrame | None = None  # the same in percent of the matched baseline mean
 
     @property
     def labels(self) -> list[str]:
@@ -104,9 +125,14 @@ class TableResult:
                     "n_expected": int(info["n_expected"]),
                     "seeds": " ".join(str(s) for s in info["completed_seeds"]),
                     "delta_pct": _nan_none(self.delta_pct.at[label, m]),
+                    "delta_pct_all_seeds": _nan_none(_at(self.delta_pct_all, label, m)),
                     "test": self.test if not pd.isna(p) else None,
                     "n_matched": int(self.n_matched.at[label, m]),
                     "p_value": _nan_none(p),
+                    "p_adjusted": _nan_none(_at(self.p_adjusted, label, m)),
+                    "adjustment": self.adjustment if not pd.isna(p) else None,
+                    "mde": _nan_none(_at(self.mde, label, m)),
+                    "mde_pct": _nan_none(_at(self.mde_pct, label, m)),
                     "significant": bool(self.significant.at[label, m]),
                     "alpha": self.alpha,
                     "best": bool(self.best.at[label, m]),
@@ -179,10 +205,13 @@ class _Row:
     runs: list[tuple[int, str, str]] = field(default_factory=list)  # (seed, run_id, status)
 
 
-def report_tables(db: Any, sweep: str, *, test: str = "ttest", alpha: float = 0.05) -> list[TableResult]:
+def report_tables(db: Any, sweep: str, *, test: str = "ttest", alpha: float = 0.05,
+                  adjust: str = "holm") -> list[TableResult]:
     """Every table of the sweep (the grid's, in order, then tables only memberships name,
-    such as a search's confirmation table), computed from the database."""
+    such as a search's confirmation table), computed from the database. `adjust`: the
+    multiple-comparison adjustment of each table's p-values (rows x metrics together)."""
     check_test(test, alpha)
+    check_adjustment(adjust)
     spec = load_spec(db, sweep)
     mem = db.memberships(sweep)
     runs = db.runs(sweep)
@@ -201,7 +230,7 @@ def report_tables(db: Any, sweep: str, *, test: str = "ttest", alpha: float = 0.
     for tname, meta, rows in tables:
         out.append(_table_result(
             sweep, tname, meta, rows, run_info, values, baseline, base_setting, base_runs, base_table,
-            base_values, paper, test, alpha, spec))
+            base_values, paper, test, alpha, spec, adjust))
     return out
 
 
@@ -315,7 +344,8 @@ def _table_result(sweep: str, tname: str, meta: Mapping[str, Any], rows: list[_R
                   run_info: Mapping[str, Mapping[str, Any]], values: Mapping[str, Mapping[str, float | None]],
                   baseline: str | None, base_setting: str | None, base_runs: list[tuple[int, str, str]],
                   base_table: str | None, base_values: Mapping[str, dict[int, float]],
-                  paper: PaperValues | None, test: str, alpha: float, spec: Mapping[str, Any]) -> TableResult:
+                  paper: PaperValues | None, test: str, alpha: float, spec: Mapping[str, Any],
+                  adjust: str = "holm") -> TableResult:
     base_cfg = spec.get("base") or {}
     settings = [_row_setting(r, run_info, base_cfg) for r in rows]
     layout = _choose_layout(meta, settings)
@@ -326,7 +356,7 @@ def _table_result(sweep: str, tname: str, meta: Mapping[str, Any], rows: list[_R
     def frame(fill: Any, dtype: Any = float) -> pd.DataFrame:
         return pd.DataFrame(fill, index=pd.Index(labels, name="row"), columns=list(metrics)).astype(dtype)
 
-    mean, std, delta, pval = (frame(np.nan) for _ in range(4))
+    mean, std, delta, delta_all, pval, padj, mde, mde_pct = (frame(np.nan) for _ in range(8))
     n, n_matched = frame(0, int), frame(0, int)
     sig, best = frame(False, bool), frame(False, bool)
     info_recs: list[dict[str, Any]] = []
@@ -334,6 +364,7 @@ def _table_result(sweep: str, tname: str, meta: Mapping[str, Any], rows: list[_R
     baseline_row: str | None = None
     untested: list[str] = []
     tested_n: set[int] = set()
+    nonzero_n: set[int] = set()
 
     for row, (target, lsg, ltemp) in zip(rows, settings):
         is_base = bool(base_runs) and (
@@ -368,24 +399,45 @@ def _table_result(sweep: str, tname: str, meta: Mapping[str, Any], rows: list[_R
                 continue
             bvals = base_values.get(m, {})
             if bvals:
-                bmean = float(np.mean(list(bvals.values())))
-                if bmean != 0:
-                    delta.at[row.label, m] = 100.0 * (mean.at[row.label, m] - bmean) / bmean
+                bmean_all = float(np.mean(list(bvals.values())))
+                if bmean_all != 0:
+                    delta_all.at[row.label, m] = 100.0 * (mean.at[row.label, m] - bmean_all) / bmean_all
             res = paired_test(vals, bvals, test=test, alpha=alpha)
             n_matched.at[row.label, m] = res.n
+            if res.n:
+                # Δ% on the seeds the test pairs, so that its sign is the sign the test sees.
+                a = np.array([vals[seed] for seed in res.seeds])
+                b = np.array([bvals[seed] for seed in res.seeds])
+                bmean = float(b.mean())
+                if bmean != 0:
+                    delta.at[row.label, m] = 100.0 * (float(a.mean()) - bmean) / bmean
+                if res.n >= 2:
+                    effect = minimum_detectable_effect(float(np.std(a - b, ddof=1)), res.n, alpha, POWER)
+                    if effect is not None:
+                        mde.at[row.label, m] = effect
+                        if bmean != 0:
+                            mde_pct.at[row.label, m] = 100.0 * effect / abs(bmean)
             if res.tested:
                 pval.at[row.label, m] = res.p_value
-                sig.at[row.label, m] = res.significant
                 tested_n.add(res.n)
+                if res.n_nonzero is not None:
+                    nonzero_n.add(res.n_nonzero)
             else:
                 row_untested = True
         if row_untested:
             untested.append(row.label)
 
+    # One family per table: every test of its rows x metrics.
+    cells = [(label, m) for label in labels for m in metrics if not pd.isna(pval.at[label, m])]
+    for (label, m), p in zip(cells, adjust_p_values([float(pval.at[label, m]) for label, m in cells], adjust)):
+        padj.at[label, m] = p
+        sig.at[label, m] = p < alpha
+
     for m in metrics:
-        col = mean[m].dropna()
+        # A mean over one seed has no spread to stand on: it never takes the bold.
+        col = mean[m][n[m] >= 2].dropna()
         if len(col):
-            shown = col.round(DECIMALS)
+            shown = col.map(lambda v: float(printed(v)))
             best.loc[shown.index[shown == shown.min()], m] = True
 
     rows_df = pd.DataFrame.from_records(info_recs).set_index("row")
@@ -414,22 +466,25 @@ def _table_result(sweep: str, tname: str, meta: Mapping[str, Any], rows: list[_R
         baseline_summary = pd.DataFrame(summary, index=["mean", "std", "n"])
 
     notes = _notes(labels, rows_df, metrics, baseline, baseline_row, base_table, base_values, tname,
-                   test, alpha, tested_n, untested, paper_df, mean, delta)
+                   test, alpha, tested_n, untested, paper_df, mean, delta, adjust=adjust, n_cells=len(cells),
+                   nonzero_n=nonzero_n, mde_pct=mde_pct)
     return TableResult(
         sweep=sweep, name=tname, title=meta.get("title"), layout=layout, metrics=metrics,
         baseline=baseline, baseline_row=baseline_row, baseline_table=base_table,
         rows=rows_df, mean=mean, std=std, n=n, delta_pct=delta, p_value=pval, n_matched=n_matched,
         significant=sig, best=best, values=values_df, test=test, alpha=alpha,
         paper=paper_df, paper_caption=paper_caption, baseline_summary=baseline_summary,
-        notes=tuple(notes))
+        notes=tuple(notes), adjustment=adjust, p_adjusted=padj, delta_pct_all=delta_all, mde=mde, mde_pct=mde_pct)
 
 
 def _notes(labels: list[str], rows: pd.DataFrame, metrics: Sequence[str], baseline: str | None,
            baseline_row: str | None, base_table: str | None, base_values: Mapping[str, dict[int, float]],
            tname: str, test: str, alpha: float, tested_n: set[int], untested: list[str],
-           paper: pd.DataFrame | None, mean: pd.DataFrame, delta: pd.DataFrame) -> list[str]:
+           paper: pd.DataFrame | None, mean: pd.DataFrame, delta: pd.DataFrame, *, adjust: str = "holm",
+           n_cells: int = 0, nonzero_n: set[int] | None = None, mde_pct: pd.DataFrame | None = None) -> list[str]:
     notes = ["Mean ± sample standard deviation (ddof = 1) over seeds; n = seeds with a completed "
-             "run. Lower is better in every column; bold: the best mean of its column."]
+             "run. Lower is better in every column; bold: the best printed mean of its column among "
+             "rows with at least 2 seeds."]
     if baseline is None or base_table is None:
         notes.append("No baseline row is registered: no change or significance is computed.")
     else:
@@ -443,8 +498,9 @@ def _notes(labels: list[str], rows: pd.DataFrame, metrics: Sequence[str], baseli
             notes.append(f"Δ% and significance need a completed run of the baseline {baseline}{where}: "
                          "it has none yet.")
         else:
-            notes.append(f"Δ%: change of the mean against the baseline {baseline}{where}, in percent "
-                         "of the baseline mean.")
+            notes.append(f"Δ%: change of the mean against the baseline {baseline}{where} on the seeds "
+                         "both have (the seeds the test pairs), in percent of the baseline's mean on them; "
+                         "tables.csv also gives it over all seeds of each (delta_pct_all_seeds).")
             zero = [m for m in metrics if base_values.get(m) and np.mean(list(base_values[m].values())) == 0]
             if zero:
                 notes.append(f"No Δ% for {', '.join(zero)}: the baseline mean is 0.")
@@ -452,12 +508,22 @@ def _notes(labels: list[str], rows: pd.DataFrame, metrics: Sequence[str], baseli
             if tested_n:
                 lo, hi = min(tested_n), max(tested_n)
                 n_text = f"n = {lo}" if lo == hi else f"n = {lo}–{hi}"
+                if adjust == "none":
+                    family = "no correction for multiple comparisons"
+                else:
+                    family = (f"p adjusted by {ADJUSTMENT_DESCRIPTIONS[adjust]} over the table's {n_cells} "
+                              "tests (rows x metrics; tables.csv has the raw and the adjusted p)")
                 notes.append(f"† p < {alpha:g} against {baseline}: {desc} over matched seeds "
-                             f"(the same seed in both rows; {n_text} pairs), no correction for "
-                             "multiple comparisons.")
-                if test == "wilcoxon" and min_wilcoxon_p(hi) >= alpha:
-                    notes.append(f"With {hi} pairs the Wilcoxon test cannot reach p < {alpha:g}: "
-                                 "no mark is possible.")
+                             f"(the same seed in both rows; {n_text} pairs), {family}.")
+                most = max(nonzero_n) if nonzero_n else hi
+                if test == "wilcoxon" and min_wilcoxon_p(most) >= alpha:
+                    notes.append(f"With at most {most} nonzero paired differences the Wilcoxon test cannot "
+                                 f"reach p < {alpha:g}: no mark is possible.")
+                detectable = _detectable_text(mde_pct, metrics)
+                if detectable:
+                    notes.append(f"Smallest change the test detects with {POWER:.0%} power at α = {alpha:g} "
+                                 f"(before adjustment), from each row's paired spread, in % of the baseline: "
+                                 f"{detectable}.")
             if untested:
                 notes.append(f"No significance test ({desc}) for {', '.join(untested)}: "
                              "fewer than 2 seeds with a result in both the row and the baseline.")
@@ -470,6 +536,23 @@ def _notes(labels: list[str], rows: pd.DataFrame, metrics: Sequence[str], baseli
     if paper is not None:
         notes.append(PAPER_CAVEAT)
     return notes
+
+
+def _detectable_text(mde_pct: pd.DataFrame | None, metrics: Sequence[str]) -> str:
+    """'row: l2_avg ±12 %, collision_avg ±80 %; ...' for the averaged metrics (all of them in the CSV)."""
+    if mde_pct is None:
+        return ""
+    shown = [m for m in metrics if m.endswith("_avg")] or list(metrics)
+    parts = []
+    for label in mde_pct.index:
+        cells = [f"{m} ±{mde_pct.at[label, m]:.0f} %" for m in shown if not pd.isna(mde_pct.at[label, m])]
+        if cells:
+            parts.append(f"{label}: {', '.join(cells)}")
+    return "; ".join(parts)
+
+
+def _at(frame: pd.DataFrame | None, label: str, metric: str) -> Any:
+    return np.nan if frame is None else frame.at[label, metric]
 
 
 def _none(v: Any) -> Any:

@@ -65,7 +65,7 @@ def _file_names(tables: Sequence[TableResult]) -> dict[str, str]:
 
 
 def write_report(db: Any, sweep: str, out_dir: Path, *, formats: Iterable[str] = FORMATS, figures: bool = True,
-                 test: str = "ttest", alpha: float = 0.05, console: Console | None = None,
+                 test: str = "ttest", alpha: float = 0.05, adjust: str = "holm", console: Console | None = None,
                  quiet: bool = False) -> list[Path]:
     """Write the sweep's report into out_dir/<sweep>/ and return the files written.
 
@@ -73,7 +73,8 @@ def write_report(db: Any, sweep: str, out_dir: Path, *, formats: Iterable[str] =
     (tables.md), "csv" (tables.csv: one row per table row x metric; values.csv: one row per
     run x metric); each also writes the grounding table (grounding.tex / .md / .csv: retrieval
     and L_SG against its floor for every row with an alignment head). figures: <table>_lambda.png for tables whose rows vary a loss weight.
-    test / alpha: the paired test against the baseline ("ttest" or "wilcoxon") and its level.
+    test / alpha: the paired test against the baseline ("ttest" or "wilcoxon") and its level;
+    adjust: "holm", "bh" or "none", the multiple-comparison adjustment over each table's tests.
     Unless quiet, the first table is printed to `console` (stdout by default).
     """
     wanted = list(dict.fromkeys(formats))
@@ -82,7 +83,7 @@ def write_report(db: Any, sweep: str, out_dir: Path, *, formats: Iterable[str] =
         raise InputError(f"unknown report format {bad[0]!r} (formats: {', '.join(FORMATS)})")
     folder = sweep_folder(Path(out_dir), sweep)
     spec = load_spec(db, sweep)
-    tables = report_tables(db, sweep, test=test, alpha=alpha)
+    tables = report_tables(db, sweep, test=test, alpha=alpha, adjust=adjust)
     folder.mkdir(parents=True, exist_ok=True)
     stems = _file_names(tables)
     written: list[Path] = []
