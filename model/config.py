@@ -2,7 +2,8 @@
 
 `RunConfig.from_dict(d)` accepts a partial nested dict (missing keys take their defaults,
 unknown keys are an InputError naming the key) and `to_dict()` returns the complete dict.
-The orchestrator canonicalises and hashes `to_dict()`, so every default lives here.
+The orchestrator canonicalises and hashes `to_dict()`, so every default lives here, and
+hashes `TRAINING_CODE_VERSION` with it.
 """
 
 from __future__ import annotations
@@ -17,6 +18,14 @@ from model.errors import InputError
 from model.scene_graph.config import SceneGraphConfig, validate_config
 
 TargetType = Literal["none", "scene_graph", "caption"]
+
+# A run's numbers depend on its configuration and on the code that trains it. Raise this
+# whenever model/ computes different numbers for the same configuration (architecture,
+# initialisation, kernels, data order, evaluation): run ids include it, so a result trained by
+# older code is never reused as the same experiment.
+# 2: the six view decoders as one grouped computation (own initialisation), SDPA attention,
+#    the ImageNet normalisation folded into the compact stem.
+TRAINING_CODE_VERSION = 2
 
 
 @dataclass
@@ -89,7 +98,10 @@ class TrainConfig:
     # Frames drawn afresh (without replacement) from the train frames each epoch, a function
     # of (seed, epoch); None: all of them every epoch.
     train_frames_per_epoch: int | None = 2560
-    eval_batch_size: int = 32  # frames per evaluation forward pass
+    # Frames per evaluation forward pass; None: as many as hold model.train.EVAL_BATCH_PIXELS
+    # input pixels (256 frames at 112x64), a fixed number, so no machine's free memory moves the
+    # numbers.
+    eval_batch_size: int | None = None
     keep_checkpoints: int = 2  # per-epoch checkpoints kept in the run folder (the newest)
     progress_every_steps: int = 10  # how often on_progress is called
 

@@ -43,6 +43,7 @@ from torch import Tensor, nn
 
 from model.data.records import CAMERAS, COMMANDS, FUTURE_STEPS
 from model.errors import InputError
+from model.grouped_transformer import GroupedDecoder
 from model.presets import LawArchitecture
 
 NUM_CAMERAS = len(CAMERAS)
@@ -66,8 +67,13 @@ class CompactCNN(nn.Module):
     """The small presets' backbone: a patchify stem, stride-2 stages, stride-1 refinements.
 
     The stem is a k x k conv with stride k (no overlap): on CPU it costs a fraction of a stack
-    of full-resolution 3x3 convs (and their BatchNorms) for the same stride.
+    of full-resolution 3x3 convs (and their BatchNorms) for the same stride. Having neither
+    padding nor overlap, it takes the ImageNet normalisation into its weights exactly
+    (W' = W / std per input channel, b' = -W' . mean), so the raw 0..255 pixels go straight
+    in and no full-resolution normalisation pass is made.
     """
+
+    takes_raw_pixels = True
 
     def __init__(self, stem_channels: int, stem_stride: int, channels: tuple[int, ...], refine_convs: int = 0):
         super().__init__()
@@ -86,6 +92,8 @@ class CompactCNN(nn.Module):
         self.layers = nn.Sequential(*layers)
         self.out_channels = in_ch
         self.num_stages = len(channels)
+        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("inv_std", 1.0 / torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
 
     def output_size(self, height: int, width: int) -> tuple[int, int]:
         height, width = height // self.stem_stride, width // self.stem_stride
@@ -93,8 +101,12 @@ class CompactCNN(nn.Module):
             height, width = _halve(height), _halve(width)
         return height, width
 
-    def forward(self, x: Tensor) -> Tensor:
-        return self.layers(x)
+    def forward(self, pixels: Tensor) -> Tensor:
+        """pixels: float 0..255 [N, 3, H, W] (any memory format)."""
+        stem = self.layers[0]
+        weight = stem.weight * self.inv_std
+        bias = -(weight * self.mean).sum(dim=(1, 2, 3))
+        return self.layers[1:](F.conv2d(pixels, weight, bias, stride=self.stem_stride))
 
 
 class Bottleneck(nn.Module):
@@ -177,11 +189,8 @@ class CameraPositionEmbedding(nn.Module):
         return self.camera[:, None, :] + grid.flatten(0, 1)[None]
 
 
-def _decoder(arch: LawArchitecture, layers: int) -> nn.TransformerDecoder:
-    layer = nn.TransformerDecoderLayer(
-        arch.latent_dim, arch.heads, dim_feedforward=arch.ffn_dim, dropout=arch.dropout, batch_first=True
-    )
-    return nn.TransformerDecoder(layer, layers)
+def _decoder(arch: LawArchitecture, layers: int, groups: int = 1) -> GroupedDecoder:
+    return GroupedDecoder(groups, layers, arch.latent_dim, arch.heads, arch.ffn_dim, arch.dropout)
 
 
 class VisionEncoder(nn.Module):
@@ -198,8 +207,8 @@ class VisionEncoder(nn.Module):
         self.projection = nn.Linear(self.backbone.out_channels, arch.latent_dim)
         self.position = CameraPositionEmbedding(rows, cols, arch.latent_dim)
         self.view_queries = nn.Parameter(torch.randn(NUM_CAMERAS, arch.queries_per_camera, arch.latent_dim) * 0.02)
-        # One decoder per camera, as LAW.
-        self.view_decoders = nn.ModuleList(_decoder(arch, arch.view_decoder_layers) for _ in range(NUM_CAMERAS))
+        # One decoder per camera, as LAW, all six run as one grouped computation.
+        self.view_decoders = _decoder(arch, arch.view_decoder_layers, groups=NUM_CAMERAS)
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN), persistent=False)
         self.register_buffer("inv_std", 1.0 / torch.tensor(IMAGENET_STD), persistent=False)
 
@@ -209,19 +218,19 @@ class VisionEncoder(nn.Module):
 
     def forward(self, images: Tensor) -> Tensor:
         batch, cameras, height, width, _ = images.shape
-        # uint8 straight from the cache, normalised here so that the model takes what the data
-        # holds. Normalising in the stored HWC layout and then viewing it as NCHW gives a
-        # channels-last tensor without a copy: oneDNN's native layout, markedly faster on CPU.
+        # uint8 straight from the cache, normalised here (or by the backbone's first layer) so
+        # that the model takes what the data holds. Converting in the stored HWC layout and then
+        # viewing it as NCHW gives a channels-last tensor without a copy: oneDNN's native
+        # layout, markedly faster on CPU.
         x = images.reshape(batch * cameras, height, width, 3).float()
-        x = x.sub_(self.mean).mul_(self.inv_std).permute(0, 3, 1, 2)
-        features = self.backbone(x)  # [B*6, C, rows, cols]
+        if not getattr(self.backbone, "takes_raw_pixels", False):
+            x = x.sub_(self.mean).mul_(self.inv_std)
+        features = self.backbone(x.permute(0, 3, 1, 2))  # [B*6, C, rows, cols]
         tokens = self.projection(features.flatten(2).transpose(1, 2))  # [B*6, rows*cols, D]
         tokens = tokens.view(batch, cameras, tokens.shape[1], tokens.shape[2]) + self.position()[None]
-        latents = [
-            decoder(self.view_queries[c].expand(batch, -1, -1), tokens[:, c])
-            for c, decoder in enumerate(self.view_decoders)
-        ]
-        return torch.cat(latents, dim=1)  # cameras in records.CAMERAS order
+        queries = self.view_queries[:, None].expand(-1, batch, -1, -1)  # [cameras, B, Q, D]
+        latents = self.view_decoders(queries, tokens.transpose(0, 1))  # [cameras, B, Q, D]
+        return latents.transpose(0, 1).flatten(1, 2)  # [B, L, D], cameras in records.CAMERAS order
 
 
 # --------------------------------------------------------------------------------------------
@@ -251,7 +260,7 @@ class WaypointDecoder(nn.Module):
     def forward(self, visual_latents: Tensor) -> Tensor:
         batch = visual_latents.shape[0]
         queries = self.waypoint_queries.expand(batch, -1, -1)
-        out = self.head(self.decoder(queries, visual_latents))
+        out = self.head(self.decoder(queries[None], visual_latents[None])[0])
         return out.view(batch, FUTURE_STEPS, NUM_COMMANDS, 2)
 
 
@@ -299,7 +308,8 @@ class LatentWorldModel(nn.Module):
         self.decoder = _decoder(arch, arch.world_model_layers)
 
     def forward(self, action_aware_latents: Tensor) -> Tensor:
-        return self.decoder(action_aware_latents, action_aware_latents)
+        a = action_aware_latents[None]
+        return self.decoder(a, a)[0]
 
 
 class LAW(nn.Module):

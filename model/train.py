@@ -133,11 +133,11 @@ class WarmupCosine:
 
 
 def _check_train_config(t: TrainConfig) -> None:
-    positive_ints = ("epochs", "batch_size", "eval_batch_size", "keep_checkpoints", "progress_every_steps")
+    positive_ints = ("epochs", "batch_size", "keep_checkpoints", "progress_every_steps")
     for name in positive_ints:
         if getattr(t, name) < 1:
             raise InputError(f"train.{name}: must be >= 1, got {getattr(t, name)}")
-    for name in ("num_threads", "max_train_frames", "max_val_frames", "train_frames_per_epoch"):
+    for name in ("num_threads", "max_train_frames", "max_val_frames", "train_frames_per_epoch", "eval_batch_size"):
         value = getattr(t, name)
         if value is not None and value < 1:
             raise InputError(f"train.{name}: must be >= 1 or null, got {value}")
@@ -273,7 +273,20 @@ def _load_latest_checkpoint(run_dir: Path, cfg: RunConfig) -> dict | None:
 # -- evaluation ----------------------------------------------------------------------------
 
 
-@torch.no_grad()
+# Input pixels per evaluation batch when train.eval_batch_size is null: 256 frames of six
+# 112x64 images. The evaluation keeps no graph (inference mode), so a batch of frames costs
+# its activations alone; large batches make the backbone's convolutions efficient.
+EVAL_BATCH_PIXELS = 256 * 6 * 112 * 64
+
+
+def eval_batch_frames(cfg: RunConfig) -> int:
+    """Frames per evaluation batch: train.eval_batch_size, else EVAL_BATCH_PIXELS' worth."""
+    if cfg.train.eval_batch_size is not None:
+        return cfg.train.eval_batch_size
+    return max(1, EVAL_BATCH_PIXELS // (6 * cfg.data.image_width * cfg.data.image_height))
+
+
+@torch.inference_mode()
 def evaluate(
     model: GroundedLAW,
     cache: Any,
@@ -511,7 +524,7 @@ def train(
 
                 t_eval = time.perf_counter()
                 metrics = evaluate(model, cache, val_frames, embeddings, weights, device=torch_device,
-                                   batch_size=tc.eval_batch_size, amp=amp) | floor
+                                   batch_size=eval_batch_frames(cfg), amp=amp) | floor
                 timings["evaluation"] += time.perf_counter() - t_eval
                 evaluation = Evaluation(epoch=epoch + 1, split="val", metrics=metrics)
                 history.append(evaluation)

@@ -38,6 +38,7 @@ from pydantic import (
 )
 from pydantic_core import PydanticCustomError
 
+import model.config as model_config
 from model.config import RunConfig, uses_alignment
 from model.data.cache import data_format_versions
 from model.errors import InputError
@@ -717,15 +718,17 @@ def canonical_json(canonical: Mapping[str, Any]) -> str:
 
 def run_id_material(canonical: Mapping[str, Any]) -> str:
     """What a run id hashes: the canonical JSON, a newline, and the JSON of the data format
-    versions (model.data.cache.data_format_versions) of the run's data source."""
+    versions (model.data.cache.data_format_versions) of the run's data source with the
+    training code's version (model.config.TRAINING_CODE_VERSION) as "training_code"."""
     formats = data_format_versions(canonical["data"]["source"])
+    formats["training_code"] = model_config.TRAINING_CODE_VERSION
     return canonical_json(canonical) + "\n" + json.dumps(formats, sort_keys=True, separators=(",", ":"))
 
 
 def run_id_for(canonical: Mapping[str, Any]) -> str:
     """RUN_ID_CHARS hex chars of sha256 of run_id_material. Pass canonical_config(...)'s
-    output: a change to RunConfig's fields or defaults, or to the format of the synthetic
-    world or the cache, changes every id, so results of an older code version are never
+    output: a change to RunConfig's fields or defaults, to the format of the synthetic
+    world or the cache, or to the training code's version changes every id, so results of an older code version are never
     mistaken for the current one."""
     return hashlib.sha256(run_id_material(canonical).encode("utf-8")).hexdigest()[:RUN_ID_CHARS]
 

@@ -193,14 +193,15 @@ def test_run_id_is_16_hex_chars_of_the_canonical_json_and_data_formats() -> None
     import hashlib
 
     from model.data.cache import CACHE_FORMAT_VERSION
+    from model.config import TRAINING_CODE_VERSION
     from model.data.synthetic.config import FORMAT_VERSION
 
     c = canonical_config({})
     rid = run_id_for(c)
     assert re.fullmatch(r"[0-9a-f]{16}", rid)
     text = json.dumps(c, sort_keys=True, separators=(",", ":"), ensure_ascii=False)
-    formats = json.dumps({"cache": CACHE_FORMAT_VERSION, "synthetic_world": FORMAT_VERSION},
-                         sort_keys=True, separators=(",", ":"))
+    formats = json.dumps({"cache": CACHE_FORMAT_VERSION, "synthetic_world": FORMAT_VERSION,
+                          "training_code": TRAINING_CODE_VERSION}, sort_keys=True, separators=(",", ":"))
     assert rid == hashlib.sha256((text + "\n" + formats).encode()).hexdigest()[:16]
 
 
@@ -215,6 +216,19 @@ def test_a_new_data_format_gives_new_run_ids(monkeypatch: pytest.MonkeyPatch) ->
     assert run_id_for(real) == before[1]  # real data does not depend on the generator
     monkeypatch.setattr(cache, "CACHE_FORMAT_VERSION", cache.CACHE_FORMAT_VERSION + 1)
     assert run_id_for(real) != before[1]
+
+
+def test_a_new_training_code_version_gives_new_run_ids(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Runs trained by code that computed different numbers are never reused."""
+    import model.config as model_config
+
+    configs = [canonical_config({}), canonical_config({"target": "scene_graph", "lambda_sg": 0.1}),
+               canonical_config({"data": {"source": "nuscenes", "dataroot": "/data/nuscenes"}})]
+    before = [run_id_for(c) for c in configs]
+    monkeypatch.setattr(model_config, "TRAINING_CODE_VERSION", model_config.TRAINING_CODE_VERSION + 1)
+    after = [run_id_for(c) for c in configs]
+    assert all(a != b for a, b in zip(after, before))
+    assert len(set(after)) == len(configs)
 
 
 def test_canonical_config_rejects_invalid_settings() -> None:
