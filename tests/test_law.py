@@ -248,3 +248,16 @@ def test_paper_preset_forward_backward_on_cpu_at_batch_1():
     assert math.isfinite(terms.total.item())
     assert model.law.vision_encoder.backbone.stem[0].weight.grad.abs().sum() > 0
     assert model.alignment_head.mlp[0].weight.grad.abs().sum() > 0
+
+
+def test_compact_stem_folds_the_normalisation_exactly():
+    """Raw pixels through the folded stem give what normalised pixels through the plain conv give."""
+    from model.law import IMAGENET_MEAN, IMAGENET_STD
+
+    torch.manual_seed(0)
+    backbone = _model(preset="small").law.vision_encoder.backbone.eval()
+    pixels = torch.randint(0, 256, (2, 3, 64, 112)).float()
+    normalised = (pixels - torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1)) / torch.tensor(IMAGENET_STD).view(1, 3, 1, 1)
+    with torch.no_grad():
+        expected = backbone.layers(normalised)
+        torch.testing.assert_close(backbone(pixels), expected, rtol=1e-4, atol=1e-4)
