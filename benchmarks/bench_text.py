@@ -8,6 +8,11 @@ times `TextEncoder.encode` at each thread count (after one warm-up batch). Print
 the token lengths and sentences/s, and what embedding a study of `--frames` frames x 2 target
 types would take at that rate. Timings on a shared machine are noisy: the load average is
 printed with them.
+
+The FLOP rate is set against the fp32 matmul peak measured in the same process, on the same
+thread count, right before each timing: the encoder's FLOPs are counted once with
+torch.utils.flop_counter over the same texts and batches (padding included), beside the
+share of padded tokens in those batches.
 """
 
 from __future__ import annotations
@@ -21,7 +26,8 @@ import time
 
 import numpy as np
 import torch
-from machine_info import cpu_model
+from torch.utils.flop_counter import FlopCounterMode
+from machine_info import cpu_model, matmul_gflops
 
 from model.config import SceneGraphConfig, TextConfig
 from model.data.records import Box
@@ -113,16 +119,26 @@ def main() -> int:
     print(f"encoder: {encoder.key}  (load {load_s:.1f} s)  batch {args.batch_size}")
     print(f"texts: {len(timed)} scene-graph texts (structured + caption), word pieces "
           f"min {timed_len.min()} p50 {np.median(timed_len):.0f} mean {timed_len.mean():.0f} max {timed_len.max()}")
+    cut = np.minimum(np.asarray(encoder.token_lengths(timed)), encoder.max_tokens)
+    batches = [sorted(cut, reverse=True)[i : i + args.batch_size] for i in range(0, len(cut), args.batch_size)]
+    padded = sum(max(b) * len(b) for b in batches)
+    with FlopCounterMode(display=False) as counter:
+        encoder.encode(timed)
+    gflop = counter.get_total_flops() / 1e9
+    print(f"FLOPs: {gflop:.1f} GFLOP for the {len(timed)} texts ({gflop / len(timed):.2f} per text); "
+          f"padded tokens {100 * (1 - cut.sum() / padded):.1f} % of the batches' tokens")
     study_texts = 2 * args.frames
     for threads in args.threads:
         torch.set_num_threads(threads)
         encoder.encode(warmup)
         load_before = os.getloadavg()[0]
+        peak = matmul_gflops()
         t = time.perf_counter()
         encoder.encode(timed)
         dt = time.perf_counter() - t
         rate = len(timed) / dt
-        print(f"threads {threads}: {rate:6.1f} sentences/s  ({dt:.1f} s for {len(timed)})  load avg {load_before:.1f}  "
+        print(f"threads {threads}: {rate:6.1f} sentences/s  ({dt:.1f} s for {len(timed)})  {gflop / dt:.1f} GFLOP/s = "
+              f"{100 * gflop / dt / peak:.0f} % of the matmul peak ({peak:.1f} GFLOP/s)  load avg {load_before:.1f}  "
               f"-> {study_texts} texts ({args.frames} frames x 2 targets): {study_texts / rate / 60:.1f} min")
     return 0
 

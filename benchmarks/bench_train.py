@@ -33,11 +33,10 @@ from contextlib import nullcontext
 from pathlib import Path
 
 import numpy as np
-from machine_info import cpu_model
+from machine_info import cpu_model, matmul_gflops
 
 SIZES = {"tiny": (64, 112), "small": (64, 112), "paper": (384, 640)}  # (height, width)
 HERE = Path(__file__).resolve().parent
-MATMUL_N = 1024
 
 
 class _MemmapCache:
@@ -57,22 +56,6 @@ class _MemmapCache:
         self.ego_future_mask = np.ones((n, 6), bool)
         self.command = rng.integers(0, 3, n)
         self.target_index = np.minimum(np.arange(n) + 3, n - 1)
-
-
-def matmul_gflops(repeats: int = 10) -> float:
-    """Median fp32 GFLOP/s of an N x N matmul on torch's current thread count."""
-    import torch
-
-    a, b = torch.randn(MATMUL_N, MATMUL_N), torch.randn(MATMUL_N, MATMUL_N)
-    out = torch.empty(MATMUL_N, MATMUL_N)
-    for _ in range(3):
-        torch.mm(a, b, out=out)
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        torch.mm(a, b, out=out)
-        times.append(time.perf_counter() - t0)
-    return 2 * MATMUL_N**3 / statistics.median(times) / 1e9
 
 
 def run_one(preset: str, steps: int, rounds: int, batch_size: int, threads: int, cache_dir: Path | None) -> dict:

@@ -1,4 +1,4 @@
-"""The machine a benchmark ran on, for the line every benchmark prints first.
+"""The machine a benchmark ran on: the line every benchmark prints first, and its matmul peak.
 
 Imported by the scripts beside it (`python benchmarks/bench_*.py` puts this folder on the path).
 """
@@ -6,6 +6,10 @@ Imported by the scripts beside it (`python benchmarks/bench_*.py` puts this fold
 from __future__ import annotations
 
 import platform
+import statistics
+import time
+
+MATMUL_N = 1024
 
 
 def cpu_model() -> str:
@@ -18,3 +22,20 @@ def cpu_model() -> str:
     except OSError:
         pass
     return platform.processor() or "unknown"
+
+
+def matmul_gflops(repeats: int = 10) -> float:
+    """Median fp32 GFLOP/s of an N x N matmul on torch's current thread count: the peak that
+    a benchmark's FLOP rate is divided by, measured in its own process right before it."""
+    import torch
+
+    a, b = torch.randn(MATMUL_N, MATMUL_N), torch.randn(MATMUL_N, MATMUL_N)
+    out = torch.empty(MATMUL_N, MATMUL_N)
+    for _ in range(3):
+        torch.mm(a, b, out=out)
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        torch.mm(a, b, out=out)
+        times.append(time.perf_counter() - t0)
+    return 2 * MATMUL_N**3 / statistics.median(times) / 1e9
