@@ -32,6 +32,7 @@ from filelock import FileLock
 from model.atomic_file import write_atomic
 from model.config import RunConfig, SceneGraphConfig, TextConfig
 from model.errors import DataError, InputError
+from model.progress import ProgressFn, report
 
 TARGET_TYPES: tuple[str, ...] = ("scene_graph", "caption")
 TEXTS_FORMAT = 1
@@ -97,15 +98,17 @@ def prepare(
     *,
     progress: bool = True,
     targets: Iterable[str] | None = None,
+    on_progress: ProgressFn | None = None,
 ) -> PreparedData:
-    """The data cache, both texts per frame, and z for cfg.target and every type in `targets`."""
+    """The data cache, both texts per frame, and z for cfg.target and every type in `targets`;
+    on_progress is told how each stage advances (model.progress)."""
     from model.data.cache import prepare_cache
 
     cfg.validate()
     needed = _targets_needed(cfg, targets)
     results_dir = Path(results_dir)
-    cache = prepare_cache(cfg.data, results_dir, progress=progress)
-    texts_path = _ensure_texts(cache, cfg.scene_graph, progress=progress)
+    cache = prepare_cache(cfg.data, results_dir, progress=progress, on_progress=on_progress)
+    texts_path = _ensure_texts(cache, cfg.scene_graph, progress=progress, on_progress=on_progress)
     data = PreparedData(cache=cache, key=preparation_key(cfg), texts_path=texts_path)
     if not needed:
         return data
@@ -117,7 +120,8 @@ def prepare(
     texts = _read_texts(texts_path, cache)
     for target in needed:
         z, stats = embed_texts_cached(
-            encoder, texts[target], cache.root / "embeddings", progress=progress, description=target
+            encoder, texts[target], cache.root / "embeddings", progress=progress, description=target,
+            on_progress=on_progress,
         )
         transform, _ = fitted_target_transform(
             cfg.text.target_transform, z[cache.indices("train")], cache.root / "embeddings" / "transforms",
@@ -137,7 +141,7 @@ def prepare(
 # -- texts -------------------------------------------------------------------------------------
 
 
-def _ensure_texts(cache: Any, sg: SceneGraphConfig, *, progress: bool) -> Path:
+def _ensure_texts(cache: Any, sg: SceneGraphConfig, *, progress: bool, on_progress: ProgressFn | None = None) -> Path:
     folder = Path(cache.root) / "texts"
     folder.mkdir(parents=True, exist_ok=True)
     path = folder / f"{scene_graph_key(sg)}.json"
@@ -146,7 +150,7 @@ def _ensure_texts(cache: Any, sg: SceneGraphConfig, *, progress: bool) -> Path:
     with FileLock(str(path.with_suffix(".lock"))):
         if _texts_ok(path, cache):  # another process wrote it while we waited
             return path
-        texts = _build_texts(cache, sg, progress=progress)
+        texts = _build_texts(cache, sg, progress=progress, on_progress=on_progress)
         payload = {
             "format": TEXTS_FORMAT,
             "cache_key": cache.key,
@@ -159,7 +163,8 @@ def _ensure_texts(cache: Any, sg: SceneGraphConfig, *, progress: bool) -> Path:
     return path
 
 
-def _build_texts(cache: Any, sg: SceneGraphConfig, *, progress: bool) -> dict[str, list[str]]:
+def _build_texts(cache: Any, sg: SceneGraphConfig, *, progress: bool,
+                 on_progress: ProgressFn | None = None) -> dict[str, list[str]]:
     from rich.progress import Progress
 
     from model.scene_graph import frame_texts
@@ -167,11 +172,13 @@ def _build_texts(cache: Any, sg: SceneGraphConfig, *, progress: bool) -> dict[st
     out: dict[str, list[str]] = {t: [] for t in TARGET_TYPES}
     with Progress(disable=not (progress and sys.stderr.isatty()), transient=True) as bar:
         task = bar.add_task("Scene graphs and texts", total=cache.n)
+        report(on_progress, "texts", 0, cache.n)
         for i in range(cache.n):
             texts = frame_texts(cache.boxes(i), sg)
             for t in TARGET_TYPES:
                 out[t].append(texts[t])
             bar.advance(task)
+            report(on_progress, "texts", i + 1, cache.n)
     return out
 
 

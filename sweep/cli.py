@@ -163,6 +163,7 @@ def run(
         retry_failed=retry_failed,
         retry_diverged=retry_diverged,
         progress=not quiet and not json_out and sys.stderr.isatty(),
+        progress_lines=not quiet and not (not json_out and sys.stderr.isatty()),
         launch=launch,
     )
     planned = [
@@ -393,7 +394,8 @@ def search(
         results_dir=results_dir.resolve(), db_url=url, jobs=jobs if jobs is not None else ex.jobs,
         runs_per_gpu=ex.runs_per_gpu, stale_after_s=ex.stale_after_s, max_attempts=ex.max_attempts,
         heartbeat_s=heartbeat_for(ex.stale_after_s),
-        progress=not quiet and not json_out and sys.stderr.isatty(), launch=launch,
+        progress=not quiet and not json_out and sys.stderr.isatty(),
+        progress_lines=not quiet and not (not json_out and sys.stderr.isatty()), launch=launch,
     )
     console = Console(stderr=json_out, highlight=False)
 

@@ -148,6 +148,21 @@ class Metric(Base):
     value: Mapped[float | None] = mapped_column(Float)  # NULL: the value was NaN or infinite
 
 
+class Preparation(Base):
+    """A sweep's shared preparation, one row per stage (model.progress): the latest pass of it."""
+
+    __tablename__ = "preparation"
+
+    sweep: Mapped[str] = mapped_column(String(100), ForeignKey("sweeps.name", ondelete="CASCADE"), primary_key=True)
+    stage: Mapped[str] = mapped_column(String(32), primary_key=True)
+    unit: Mapped[str] = mapped_column(String(16))
+    done: Mapped[int] = mapped_column(Integer)
+    total: Mapped[int] = mapped_column(Integer)
+    started_at: Mapped[dt.datetime] = mapped_column(DateTime)
+    updated_at: Mapped[dt.datetime] = mapped_column(DateTime)
+    finished_at: Mapped[dt.datetime | None] = mapped_column(DateTime)
+
+
 # --------------------------------------------------------------------------------------------
 # Helpers
 # --------------------------------------------------------------------------------------------
@@ -600,6 +615,34 @@ class ResultsDB:
                         Metric.name == r["name"], Metric.horizon == r["horizon"]))
                 conn.execute(insert(Metric), rows)
 
+    # --- the shared preparation
+
+    def record_preparation(self, sweep: str, stage: str, unit: str, done: int, total: int) -> None:
+        """Where a stage of the sweep's preparation stands. done == 0 starts a new pass of the
+        stage (its start time is now); done >= total ends it."""
+        now = utcnow()
+        values = {"unit": unit, "done": int(done), "total": int(total), "updated_at": now,
+                  "finished_at": now if done >= total else None}
+        with self._write() as conn:
+            key = (Preparation.sweep == sweep, Preparation.stage == stage)
+            if done == 0 or not conn.execute(select(Preparation.stage).where(*key)).first():
+                conn.execute(delete(Preparation).where(*key))
+                conn.execute(insert(Preparation).values(sweep=sweep, stage=stage, started_at=now, **values))
+            else:
+                conn.execute(update(Preparation).where(*key).values(**values))
+
+    def drop_unfinished_preparation(self, sweep: str) -> None:
+        """Forget the stages of the sweep's preparation that did not finish (it stopped)."""
+        with self._write() as conn:
+            conn.execute(delete(Preparation).where(Preparation.sweep == sweep, Preparation.finished_at.is_(None)))
+
+    def preparation(self, sweep: str) -> list[dict[str, Any]]:
+        """The sweep's preparation stages, in the order they started."""
+        q = select(Preparation.__table__).where(Preparation.sweep == sweep).order_by(Preparation.started_at,
+                                                                                       Preparation.stage)
+        with self._read() as conn:
+            return [dict(r) for r in conn.execute(q).mappings()]
+
     # --- reading (pandas)
 
     def runs(self, sweep: str | None = None) -> pd.DataFrame:
@@ -609,6 +652,16 @@ class ResultsDB:
             q = q.where(Run.id.in_(select(Membership.run_id).where(Membership.sweep == sweep)))
         with self._read() as conn:
             return pd.read_sql(q.order_by(Run.seed, Run.id), conn, dtype={"pid": "Int64"})
+
+    def runs_by_id(self, run_ids: Iterable[str]) -> pd.DataFrame:
+        """The runs table's rows of `run_ids` (those that exist), ordered by seed then id."""
+        ids = list(run_ids)
+        q = select(Run.__table__).order_by(Run.seed, Run.id)
+        with self._read() as conn:
+            frames = [pd.read_sql(q.where(Run.id.in_(chunk)), conn, dtype={"pid": "Int64"}) for chunk in _chunks(ids)]
+        if not frames:
+            return pd.DataFrame(columns=[c.name for c in Run.__table__.columns])
+        return pd.concat(frames, ignore_index=True)
 
     def statuses(self, run_ids: Iterable[str] | None = None) -> dict[str, str]:
         with self._read() as conn:

@@ -1,7 +1,8 @@
-"""The runs table as the orchestrator reads it: typed rows, and database timestamps as seconds.
+"""The runs table as the orchestrator reads it: typed rows, and database timestamps as seconds;
+the preparation table as stages with their rate and ETA.
 
-The read side of the database layer that status views, live displays and the scheduler share,
-so that none of them imports another to read a run.
+The read side of the database layer that status views, live displays, the scheduler and the
+preparation's progress share, so that none of them imports another to read a record.
 """
 
 from __future__ import annotations
@@ -10,6 +11,7 @@ import datetime as dt
 import json
 import math
 import time
+from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Any
 
@@ -80,7 +82,15 @@ def run_row(rec: dict) -> RunRow:
 
 def read_runs(db: Any, sweep: str) -> dict[str, RunRow]:
     """The sweep's runs by id (from ResultsDB.runs), with NaN/NaT normalised to None and progress parsed."""
-    df = db.runs(sweep)
+    return _rows(db.runs(sweep))
+
+
+def read_runs_by_id(db: Any, run_ids: Iterable[str]) -> dict[str, RunRow]:
+    """The runs of `run_ids` by id (from ResultsDB.runs_by_id), as read_runs gives them."""
+    return _rows(db.runs_by_id(run_ids))
+
+
+def _rows(df: Any) -> dict[str, RunRow]:
     if df is None or len(df) == 0:
         return {}
     return {str(rec["id"]): run_row(rec) for rec in df.to_dict(orient="records")}
@@ -119,3 +129,68 @@ def last_line(text: str | None) -> str:
         return ""
     lines = [ln.strip() for ln in str(text).strip().splitlines() if ln.strip()]
     return lines[-1] if lines else ""
+
+
+def format_duration(seconds: float | None) -> str:
+    if seconds is None:
+        return "-"
+    s = int(round(seconds))
+    if s < 60:
+        return f"{s}s"
+    m, s = divmod(s, 60)
+    if m < 60:
+        return f"{m}m{s:02d}s"
+    h, m = divmod(m, 60)
+    return f"{h}h{m:02d}m"
+
+
+@dataclass
+class PreparationStage:
+    """One stage of the sweep's shared preparation (model.progress), as last recorded."""
+
+    stage: str
+    unit: str
+    done: int
+    total: int
+    started_at: str
+    elapsed_s: float  # from its start to its last record (to its end once finished)
+    rate: float | None  # units per second
+    eta_s: float | None  # until the stage is done; None when finished or not moving yet
+    finished: bool
+    updated_age_s: float | None  # how long ago it was last recorded
+
+
+def stage_rate_eta(done: int, total: int, elapsed_s: float) -> tuple[float | None, float | None]:
+    """(units per second, seconds left) of a stage that did `done` of `total` in `elapsed_s`."""
+    if done <= 0 or elapsed_s <= 0:
+        return None, None
+    rate = done / elapsed_s
+    return rate, max(0, total - done) / rate
+
+
+def preparation_stages(records: list[dict], now: float | None = None) -> list[PreparationStage]:
+    """The database's preparation rows (ResultsDB.preparation) as stages with rate and ETA."""
+    out = []
+    for r in records:
+        started = timestamp_s(r["started_at"]) or 0.0
+        updated = timestamp_s(r["updated_at"]) or started
+        finished = r.get("finished_at") is not None
+        rate, eta = stage_rate_eta(int(r["done"]), int(r["total"]), updated - started)
+        out.append(PreparationStage(
+            stage=str(r["stage"]), unit=str(r["unit"]), done=int(r["done"]), total=int(r["total"]),
+            started_at=str(r["started_at"]), elapsed_s=max(0.0, updated - started), rate=rate,
+            eta_s=None if finished else eta, finished=finished, updated_age_s=age_s(r["updated_at"], now)))
+    return out
+
+
+def preparation_line(p: PreparationStage) -> str:
+    """`cache 1200/4000 frames (30%), 85 frames/s, 33s left` (the plain form of a stage)."""
+    pct = f" ({100 * p.done // p.total}%)" if p.total else ""
+    text = f"{p.stage} {p.done}/{p.total} {p.unit}{pct}"
+    if p.finished:
+        return text + f", done in {format_duration(p.elapsed_s)}"
+    if p.rate is not None:
+        text += f", {p.rate:.3g} {p.unit}/s"
+    if p.eta_s is not None:
+        text += f", {format_duration(p.eta_s)} left"
+    return text

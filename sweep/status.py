@@ -16,7 +16,16 @@ from rich.table import Table
 from rich.text import Text
 
 from sweep.execution.protocol import DEFAULT_STALE_AFTER_S
-from sweep.rows import RunRow, age_s, last_line, read_runs, timestamp_s
+from sweep.rows import (
+    PreparationStage,
+    RunRow,
+    age_s,
+    format_duration,
+    last_line,
+    preparation_stages,
+    read_runs,
+    timestamp_s,
+)
 from sweep.states import CLAIMABLE, DISPLAY_ORDER
 
 # Symbol and colour per state in the coverage matrix.
@@ -106,6 +115,12 @@ class SweepStatus:
     runs_total: int = 0
     train_seconds_mean: float | None = None
     notes: list[str] = field(default_factory=list)
+    preparation: list[PreparationStage] = field(default_factory=list)
+    preparing: bool = False  # a stage is under way (recorded within stale_after_s, not finished)
+    preparation_eta_s: float | None = None
+    # eta_s counts the preparation still to do; until a run has trained, it is that alone and
+    # the runs' time is not in it yet.
+    eta_runs_known: bool = True
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -194,9 +209,10 @@ def compute_status(
     slots: int | None = None,
     now: float | None = None,
 ) -> SweepStatus:
-    """The status of `sweep` from the database: its runs and their table memberships."""
+    """The status of `sweep` from the database: its runs, their table memberships and its
+    shared preparation."""
     return build_status(sweep, read_runs(db, sweep), _memberships(db, sweep), stale_after_s=stale_after_s,
-                        table_order=table_order, slots=slots, now=now)
+                        table_order=table_order, slots=slots, now=now, preparation=db.preparation(sweep))
 
 
 def build_status(
@@ -209,8 +225,10 @@ def build_status(
     slots: int | None = None,
     labels: dict[str, list[str]] | None = None,
     now: float | None = None,
+    preparation: list[dict] | None = None,
 ) -> SweepStatus:
-    """The status from the sweep's run rows and membership records (sweep.db's columns)."""
+    """The status from the sweep's run rows, membership records and preparation records
+    (sweep.db's columns)."""
     if labels is None:
         labels = {}
         for m in members:
@@ -291,24 +309,21 @@ def build_status(
             running=[(r.elapsed_s, run_fraction(rows[r.run_id].progress)) for r in running],
             mean_run_s=mean_s, slots=n_slots,
         )
+    stages = preparation_stages(preparation or [], now)
+    active = [p for p in stages if not p.finished and p.updated_age_s is not None and p.updated_age_s <= stale_after_s]
+    prep_eta = None
+    runs_known = True
+    if active:
+        prep_eta = sum(p.eta_s for p in active if p.eta_s is not None) if any(p.eta_s is not None for p in active) else None
+        if prep_eta is not None:
+            runs_known = eta is not None
+            eta = prep_eta + (eta or 0.0)
     return SweepStatus(
         sweep=sweep, counts=counts, tables=coverage, running=running, stale=stale,
         problems=problems, eta_s=eta, stale_after_s=stale_after_s, runs_total=len(rows),
-        train_seconds_mean=mean_s,
+        train_seconds_mean=mean_s, preparation=stages, preparing=bool(active), preparation_eta_s=prep_eta,
+        eta_runs_known=runs_known,
     )
-
-
-def format_duration(seconds: float | None) -> str:
-    if seconds is None:
-        return "-"
-    s = int(round(seconds))
-    if s < 60:
-        return f"{s}s"
-    m, s = divmod(s, 60)
-    if m < 60:
-        return f"{m}m{s:02d}s"
-    h, m = divmod(m, 60)
-    return f"{h}h{m:02d}m"
 
 
 def summary_text(st: SweepStatus) -> Text:
@@ -327,9 +342,27 @@ def summary_text(st: SweepStatus) -> Text:
         t.append(f" · {c['pruned']} pruned", style="blue")
     if st.stale:
         t.append(f" · {len(st.stale)} stale", style="bold yellow")
+    if st.preparing:
+        t.append(" · preparing", style="cyan")
     if st.eta_s is not None:
-        t.append(f" · ETA {format_duration(st.eta_s)}")
+        t.append(f" · ETA {format_duration(st.eta_s)}" if st.eta_runs_known
+                 else f" · ETA > {format_duration(st.eta_s)} (preparation; runs not timed yet)")
     return t
+
+
+def preparation_table(st: SweepStatus) -> Table:
+    title = "preparation" + ("" if st.preparing else " (not under way)")
+    tbl = Table(title=title, title_justify="left", show_edge=False, pad_edge=False)
+    for col in ("stage", "done", "rate", "started (UTC)", "ETA"):
+        tbl.add_column(col, justify="left" if col in ("stage", "started (UTC)") else "right")
+    for p in st.preparation:
+        pct = f" ({100 * p.done // p.total}%)" if p.total else ""
+        rate = f"{p.rate:.3g} {p.unit}/s" if p.rate is not None else "-"
+        eta = "done" if p.finished else format_duration(p.eta_s)
+        if not p.finished and p.updated_age_s is not None and p.updated_age_s > st.stale_after_s:
+            eta = f"stopped ({format_duration(p.updated_age_s)} ago)"
+        tbl.add_row(p.stage, f"{p.done}/{p.total} {p.unit}{pct}", rate, p.started_at[:19], eta)
+    return tbl
 
 
 def running_table(running: list[RunningRun], title: str = "running") -> Table:
@@ -380,6 +413,9 @@ def legend() -> Text:
 
 def render_status(st: SweepStatus, console: Console) -> None:
     console.print(summary_text(st))
+    if st.preparation and (st.preparing or st.counts.get("completed", 0) + len(st.running) == 0):
+        console.print()
+        console.print(preparation_table(st))
     for cov in st.tables:
         console.print()
         console.print(coverage_table(cov))

@@ -93,7 +93,7 @@ tables:
 # --------------------------------------------------------------------------------------------
 
 
-def test_initial_migration_creates_exactly_the_models(tmp_path: Path) -> None:
+def test_the_migrations_create_exactly_the_models(tmp_path: Path) -> None:
     url = _url(tmp_path, "empty.db")
     db = ResultsDB(url)
     head = ScriptDirectory.from_config(alembic_config()).get_current_head()
@@ -102,7 +102,8 @@ def test_initial_migration_creates_exactly_the_models(tmp_path: Path) -> None:
     with engine.connect() as conn:
         diff = compare_metadata(MigrationContext.configure(conn, opts={"compare_type": True, "version_table": VERSION_TABLE}), Base.metadata)
         assert diff == []
-        assert set(inspect(conn).get_table_names()) == {"sweeps", "runs", "memberships", "metrics", VERSION_TABLE}
+        assert set(inspect(conn).get_table_names()) == {"sweeps", "runs", "memberships", "metrics", "preparation",
+                                                        VERSION_TABLE}
     engine.dispose()
 
 
@@ -139,7 +140,8 @@ def test_alembic_command_line_with_the_shipped_ini(tmp_path: Path) -> None:
     out = subprocess.run([sys.executable, "-m", "alembic", "-c", str(ROOT / "sweep" / "alembic.ini"), "upgrade", "head"],
                          cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
-    assert ResultsDB(_url(tmp_path, "cli.db"), migrate=False).current_revision() == "0001"
+    head = ScriptDirectory.from_config(alembic_config()).get_current_head()
+    assert ResultsDB(_url(tmp_path, "cli.db"), migrate=False).current_revision() == head
 
 
 def _open_at_barrier(url: str, barrier) -> str | None:
@@ -157,7 +159,7 @@ def test_concurrent_openers_migrate_a_new_database_once(tmp_path: Path) -> None:
         barrier = manager.Barrier(n)
         with FORK.Pool(n) as pool:
             revs = pool.starmap(_open_at_barrier, [(url, barrier)] * n)
-    assert revs == ["0001"] * n
+    assert revs == [ScriptDirectory.from_config(alembic_config()).get_current_head()] * n
     engine = create_engine(url)
     with engine.connect() as conn:
         assert compare_metadata(MigrationContext.configure(conn, opts={"version_table": VERSION_TABLE}),

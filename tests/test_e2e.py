@@ -140,7 +140,11 @@ def smoke(tmp_path_factory):
           lambda: sw.db.exists() and sw.query("SELECT 1 FROM metrics LIMIT 1"), procs=[p])
     running = {rid: r["pid"] for rid, r in sw.runs().items() if r["status"] == "running"}
     p.send_signal(signal.SIGINT)
-    facts["interrupt"] = {"returncode": _finish(p)[0], "running": running, "runs": sw.runs(),
+    rc, output = _finish(p)
+    facts["preparation"] = {"output": output, "rows": sw.query(
+        "SELECT stage, unit, done, total, finished_at IS NOT NULL FROM preparation WHERE sweep = 'smoke' "
+        "ORDER BY started_at, stage")}
+    facts["interrupt"] = {"returncode": rc, "running": running, "runs": sw.runs(),
                           "alive": [pid for pid in running.values() if pid and _alive(pid)],
                           "integrity": sw.integrity()}
 
@@ -171,6 +175,23 @@ def smoke(tmp_path_factory):
     facts["rerun"] = {"returncode": again.returncode, "output": again.stdout + again.stderr,
                       "logs_unchanged": logs == {rid: sw.log(rid) for rid in facts["after"]}}
     return sw, facts
+
+
+def test_the_preparation_is_logged_plainly_and_recorded_stage_by_stage(smoke):
+    _, facts = smoke
+    out = facts["preparation"]["output"]
+    # Not a terminal: plain lines, each stage from 0 % to its end, about every tenth.
+    for stage, unit, total in (("world", "scenes", 6), ("cache", "frames", None), ("texts", "frames", None)):
+        lines = [ln for ln in out.splitlines() if ln.startswith(f"preparing: {stage} ")]
+        assert lines and lines[0].startswith(f"preparing: {stage} 0/"), out
+        assert f" {unit} (100%), done in " in lines[-1], out
+        assert len(lines) >= 2, lines
+        if total is not None:
+            assert lines[-1].startswith(f"preparing: {stage} {total}/{total} {unit}")
+    assert any(ln.startswith("preparing: embeddings ") and "(100%)" in ln for ln in out.splitlines()), out
+    rows = facts["preparation"]["rows"]
+    assert [r[0] for r in rows][:3] == ["world", "cache", "texts"] and "embeddings" in [r[0] for r in rows]
+    assert all(done == total and finished for _, _, done, total, finished in rows), rows
 
 
 def test_ctrl_c_stops_workers_and_marks_their_runs(smoke):

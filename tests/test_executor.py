@@ -492,6 +492,40 @@ def test_two_schedulers_at_once_train_each_run_once(tmp_path):
     assert fs.integrity_ok()
 
 
+OTHER_GRID = FAKE_GRID.replace("      - {label: sg, target: scene_graph, lambda_sg: 0.1}",
+                               "      - {label: cap, target: caption, lambda_sg: 0.2}")
+
+
+def test_two_sweep_runs_of_different_grids_under_one_sweep_name_each_finish_their_runs(tmp_path):
+    import threading
+
+    a = FakeSweep(tmp_path)
+    b = FakeSweep(tmp_path, grid=OTHER_GRID)  # registered second: the sweep's tables are b's now
+    assert a.spec.name == b.spec.name and set(a.ids) != set(b.ids)
+    a.set_plan({rid: {"epoch_s": 0.3} for rid in set(a.ids) | set(b.ids)})
+    results = {}
+
+    def go(name, fs):
+        results[name] = fs.scheduler(jobs=2).run()
+
+    threads = [threading.Thread(target=go, args=(n, fs)) for n, fs in (("a", a), ("b", b))]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join(timeout=300)
+    for name, fs in (("a", a), ("b", b)):
+        out = results[name]
+        assert out.exit_code == 0 and out.statuses == {rid: "completed" for rid in fs.ids}, (name, out.statuses)
+    everything = set(a.ids) | set(b.ids)
+    starts = [e["run"] for e in a.events("start")]
+    assert sorted(starts) == sorted(everything)  # each run once, the shared baseline runs too
+    assert sorted(results["a"].trained + results["b"].trained) == sorted(everything)
+    # The sweep shows the grid registered last; a's own runs keep their results.
+    assert set(a.db.runs("fake")["id"]) == set(b.ids)
+    assert all(a.db.get_run(rid)["status"] == "completed" for rid in a.ids)
+    assert len(a.db.metrics(a.ids)) > 0 and a.integrity_ok()
+
+
 def test_stale_run_of_a_dead_host_is_requeued_and_finished(tmp_path):
     fs = FakeSweep(tmp_path)
     victim = fs.ids[0]

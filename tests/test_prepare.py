@@ -54,7 +54,7 @@ def world(tmp_path, monkeypatch):
         counts["load_encoder"] += 1
         return encoder
 
-    monkeypatch.setattr(model.data.cache, "prepare_cache", lambda data, results_dir, progress=True: cache)
+    monkeypatch.setattr(model.data.cache, "prepare_cache", lambda data, results_dir, progress=True, on_progress=None: cache)
     monkeypatch.setattr(model.scene_graph, "frame_texts", counted_frame_texts)
     monkeypatch.setattr(model.text, "load_encoder", fake_load_encoder)
     return cache, encoder, counts

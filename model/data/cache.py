@@ -50,6 +50,7 @@ from model.config import DataConfig
 from model.data.records import CAMERAS, FUTURE_STEPS, Box, Frame
 from model.data.synthetic.config import FORMAT_VERSION as SYNTHETIC_FORMAT_VERSION
 from model.errors import DataError, InputError
+from model.progress import ProgressFn, report
 
 CACHE_FORMAT_VERSION = 1
 VERIFY_AUTO_MAX_BYTES = 256 * 2**20
@@ -82,7 +83,8 @@ def synthetic_root_name(data: DataConfig) -> str:
             f"-{data.synthetic_image_width}x{data.synthetic_image_height}")
 
 
-def data_root_for(data: DataConfig, results_dir: Path, *, progress: bool = True) -> tuple[Path, str]:
+def data_root_for(data: DataConfig, results_dir: Path, *, progress: bool = True,
+                  on_progress: ProgressFn | None = None) -> tuple[Path, str]:
     """(dataroot, version) for a data configuration; generates the synthetic world on first use.
 
     Synthetic worlds are written under `data.dataroot` when set, else `results_dir/data`, in a
@@ -111,7 +113,7 @@ def data_root_for(data: DataConfig, results_dir: Path, *, progress: bool = True)
 
             generate(root, scenes=data.synthetic_scenes, seed=data.synthetic_seed,
                      image_width=data.synthetic_image_width, image_height=data.synthetic_image_height,
-                     progress=progress)
+                     progress=progress, on_progress=on_progress)
             if not marker.is_file():
                 raise DataError(f"synthetic generation finished without writing {marker}")
         _check_generation_parameters(marker, data)
@@ -309,13 +311,14 @@ def _hash_file(file: Path, *, offset: int = 0) -> str:
 
 
 def prepare_cache(data: DataConfig, results_dir: Path, *, progress: bool = True,
-                  workers: int | None = None) -> PreparedCache:
+                  workers: int | None = None, on_progress: ProgressFn | None = None) -> PreparedCache:
     """The cache for `data`, built once (under a file lock) and reused afterwards.
 
     A partial or corrupt cache under the same key is rebuilt. workers: image decoding
-    processes (default os.cpu_count()).
+    processes (default os.cpu_count()). on_progress: see model.progress (stages "world" and
+    "cache").
     """
-    dataroot, version = data_root_for(data, results_dir, progress=progress)
+    dataroot, version = data_root_for(data, results_dir, progress=progress, on_progress=on_progress)
     fields = cache_key_fields(data, dataroot, version)
     key = cache_key(fields)
     cache_dir = Path(results_dir) / "cache"
@@ -333,7 +336,7 @@ def prepare_cache(data: DataConfig, results_dir: Path, *, progress: bool = True,
         tmp.mkdir()
         try:
             _build(tmp, data, dataroot, version, key, fields, workers=workers or os.cpu_count() or 1,
-                   progress=progress)
+                   progress=progress, on_progress=on_progress)
             if final.exists():
                 trash = cache_dir / f".trash-{key}-{uuid.uuid4().hex[:8]}"
                 os.replace(final, trash)
@@ -348,7 +351,7 @@ def prepare_cache(data: DataConfig, results_dir: Path, *, progress: bool = True,
 
 
 def _build(tmp: Path, data: DataConfig, dataroot: Path, version: str, key: str, fields: dict, *,
-           workers: int, progress: bool) -> None:
+           workers: int, progress: bool, on_progress: ProgressFn | None = None) -> None:
     from model.data.nuscenes_loader import load_frames
 
     frames = load_frames(dataroot, version, target_horizon=data.target_horizon, progress=progress)
@@ -360,9 +363,11 @@ def _build(tmp: Path, data: DataConfig, dataroot: Path, version: str, key: str, 
     data_offset = images.offset
     digest = hashlib.blake2b(digest_size=16)
     tasks = [([f.image_paths[c] for c in CAMERAS], data.image_width, data.image_height) for f in frames]
+    report(on_progress, "cache", 0, n)
     for i, frame_images in enumerate(_resized_images(tasks, workers, progress)):
         images[i] = frame_images
         digest.update(frame_images.tobytes())  # in index order: the array's bytes in C order
+        report(on_progress, "cache", i + 1, n)
     images.flush()
     del images
     files["images.npy"] = {"size": (tmp / "images.npy").stat().st_size, "shape": list(shape), "dtype": "uint8",

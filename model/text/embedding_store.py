@@ -38,6 +38,7 @@ from filelock import FileLock
 
 from model.atomic_file import write_atomic
 from model.errors import InputError
+from model.progress import ProgressFn
 from model.text.encoder import TextEncoder
 
 STORE_FORMAT = 1
@@ -64,11 +65,13 @@ def embed_texts_cached(
     *,
     progress: bool = True,
     description: str = "",
+    on_progress: ProgressFn | None = None,
 ) -> tuple[np.ndarray, EmbeddingStats]:
     """Embeddings of `texts` (float32 [n, encoder.dim], rows in input order) and what it took.
 
     Texts already in `store_dir/<encoder.key>/` are read back; the others are embedded with
-    `encoder` (a rich progress bar named after `description`, e.g. the target type) and added.
+    `encoder` (a rich progress bar named after `description`, e.g. the target type) and added;
+    on_progress hears of them as stage "embeddings" (model.progress).
     """
     texts = list(texts)
     for i, t in enumerate(texts):
@@ -87,7 +90,7 @@ def embed_texts_cached(
         if missing:
             new_texts = [unique[h] for h in missing]
             truncated = encoder.truncated_mask(new_texts)
-            vectors = encoder.encode(new_texts, progress=progress, description=description)
+            vectors = encoder.encode(new_texts, progress=progress, description=description, on_progress=on_progress)
             store.append(missing, vectors, truncated)
 
     out = np.empty((len(texts), encoder.dim), dtype=np.float32)

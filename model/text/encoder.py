@@ -33,6 +33,7 @@ import numpy as np
 
 from model.config import TextConfig
 from model.errors import InputError
+from model.progress import ProgressFn, report
 
 # Bump when the way texts become vectors changes (prompt format, pooling, end token):
 # it is part of every key, so old cached embeddings are never mixed with new ones.
@@ -58,8 +59,10 @@ class TextEncoder(ABC):
     max_tokens: int
     batch_size: int
 
-    def encode(self, texts: Sequence[str], *, progress: bool = False, description: str = "") -> np.ndarray:
-        """Embed `texts` in batches; returns float32 [n, dim], every row of unit L2 norm."""
+    def encode(self, texts: Sequence[str], *, progress: bool = False, description: str = "",
+               on_progress: ProgressFn | None = None) -> np.ndarray:
+        """Embed `texts` in batches; returns float32 [n, dim], every row of unit L2 norm.
+        on_progress: told after each batch, as stage "embeddings" (model.progress)."""
         texts = _check_texts(texts)
         out = np.zeros((len(texts), self.dim), dtype=np.float32)
         if not texts:
@@ -72,6 +75,7 @@ class TextEncoder(ABC):
         lengths = np.minimum(np.asarray(self.token_lengths(texts)), self.max_tokens)
         order = np.argsort(-lengths, kind="stable").tolist()
         label = f"Embedding {description} texts" if description else "Embedding texts"
+        report(on_progress, "embeddings", 0, len(texts))
         with _progress_bar(progress, label, len(texts)) as advance:
             for start in range(0, len(order), self.batch_size):
                 rows = order[start : start + self.batch_size]
@@ -82,6 +86,7 @@ class TextEncoder(ABC):
                     raise RuntimeError(f"{self.key}: encoder returned non-finite values")
                 out[rows] = emb
                 advance(len(rows))
+                report(on_progress, "embeddings", start + len(rows), len(texts))
         norms = np.linalg.norm(out, axis=1, keepdims=True)
         if (norms == 0).any():
             raise RuntimeError(f"{self.key}: encoder returned a zero vector")

@@ -227,15 +227,19 @@ def default_worker_argv(settings: SweepSettings) -> WorkerArgs:
     return lambda run, slot, attempt: [sys.executable, "-m", WORKER_MODULE, *args(run, slot, attempt)]
 
 
-def default_prepare_args(settings: SweepSettings, configs_file: Path) -> list[str]:
-    """The arguments of `python -m sweep.execution.worker` for the shared preparation."""
+def default_prepare_args(settings: SweepSettings, configs_file: Path, sweep: str) -> list[str]:
+    """The arguments of `python -m sweep.execution.worker` for the shared preparation of
+    `sweep` (its progress is recorded in the sweep's results database)."""
     return [
         "prepare",
         "--configs", str(configs_file),
         "--results-dir", str(settings.results_dir),
+        "--db", settings.db_url,
+        "--sweep", sweep,
         "--progress" if settings.progress else "--no-progress",
+        "--progress-lines" if settings.progress_lines else "--no-progress-lines",
     ]
 
 
-def default_prepare_argv(settings: SweepSettings, configs_file: Path) -> list[str]:
-    return [sys.executable, "-m", WORKER_MODULE, *default_prepare_args(settings, configs_file)]
+def default_prepare_argv(settings: SweepSettings, configs_file: Path, sweep: str) -> list[str]:
+    return [sys.executable, "-m", WORKER_MODULE, *default_prepare_args(settings, configs_file, sweep)]

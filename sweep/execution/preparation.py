@@ -3,7 +3,8 @@ once in a child process before the first worker starts.
 
 Its own process: the encoder's memory and any CUDA context go away with it. It keeps the
 terminal so that the preparation's progress is visible, in a session of its own so that
-Ctrl-C is forwarded like the workers'.
+Ctrl-C is forwarded like the workers'. It tells how far it is through
+sweep.execution.progress.PreparationProgress.
 """
 
 from __future__ import annotations
@@ -62,3 +63,4 @@ def wait(proc: ProcessHandle, *, poll_s: float, signals: Callable[[], int]) -> i
 
 def _quiet_env(progress: bool) -> dict[str, str]:
     return {} if progress else {"HF_HUB_DISABLE_PROGRESS_BARS": "1"}
+

@@ -48,7 +48,7 @@ from sweep.execution.protocol import (
     run_dir_for,
 )
 from sweep.execution.slots import Slot, detect_gpus, plan_slots
-from sweep.rows import RunRow, read_runs, run_row
+from sweep.rows import RunRow, read_runs_by_id, run_row
 from sweep.states import CLAIMABLE, FINISHED, SETTLED, RunStatus
 
 
@@ -124,7 +124,7 @@ class ResultsStore(Protocol):
     def requeue_stale(self, *, stale_after_s: float, max_attempts: int) -> list[str]: ...
     def heartbeat(self, run_id: str, *, pid: int, progress: dict | None = None, attempt: int | None = None) -> bool: ...
     def reset(self, run_ids: Iterable[str], *, from_statuses: Iterable[str]) -> int: ...
-    def runs(self, sweep: str | None = None) -> Any: ...
+    def runs_by_id(self, run_ids: Iterable[str]) -> Any: ...
 
 
 @dataclass(frozen=True)
@@ -144,6 +144,9 @@ class SweepSettings:
     poll_s: float = 0.25  # longest sleep between checks (an exiting worker wakes the loop at once)
     refresh_s: float = 1.0
     progress: bool = True  # show preparation progress bars
+    # Print a plain line of the preparation's progress about every tenth of a stage or 30 s
+    # (for a log that is not a terminal); the database records it either way.
+    progress_lines: bool = False
     # How a worker process starts: "fork" from a preloaded server (Linux), or "exec" a new
     # interpreter (`python -m sweep.execution.worker`); see ForkLauncher.
     launch: str = "fork"
@@ -306,7 +309,9 @@ class SweepScheduler:
     # --- queue
 
     def _rows(self) -> dict[str, RunRow]:
-        return read_runs(self.db, self.sweep)
+        # Our runs by id, not the sweep's current members: another `sweep run` of the same
+        # sweep name may register another grid meanwhile, and our runs stay ours to finish.
+        return read_runs_by_id(self.db, self.order)
 
     def _with_status(self, rows: dict[str, RunRow], statuses: Iterable[str]) -> list[str]:
         wanted = set(statuses)
@@ -406,12 +411,13 @@ class SweepScheduler:
             proc: ProcessHandle | None = None
             if self.prepare_argv is None and isinstance(self.launcher, ForkLauncher):
                 try:
-                    proc = preparation.start_forked(self.launcher, default_prepare_args(self.settings, path),
+                    proc = preparation.start_forked(self.launcher,
+                                                    default_prepare_args(self.settings, path, self.sweep),
                                                     progress=progress)
                 except (OSError, EOFError, ValueError) as exc:
                     self._fall_back_to_exec(exc)
             if proc is None:
-                argv = (self.prepare_argv or (lambda f: default_prepare_argv(self.settings, f)))(path)
+                argv = (self.prepare_argv or (lambda f: default_prepare_argv(self.settings, f, self.sweep)))(path)
                 proc = preparation.start_exec(argv, self._base_env, progress=progress)
             rc = preparation.wait(proc, poll_s=self.settings.poll_s * 5, signals=lambda: self._signals)
         return rc, time.monotonic() - t0

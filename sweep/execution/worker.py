@@ -341,6 +341,10 @@ def prepare_all(args: argparse.Namespace) -> int:
     from model.prepare import prepare, preparation_key
 
     results_dir = Path(args.results_dir).resolve()
+    if (args.db is None) != (args.sweep is None):
+        print("error: --db and --sweep go together", file=sys.stderr, flush=True)
+        return EXIT_INPUT
+    on_progress = _preparation_progress(args)
     # Per key, one config per target type in use (a run without a target needs no embeddings):
     # prepare() is idempotent, so the second target of a key only confirms what exists.
     groups: dict[str, tuple[RunConfig, set[str]]] = {}
@@ -353,7 +357,7 @@ def prepare_all(args: argparse.Namespace) -> int:
             targets.add(cfg.target)
         for key, (cfg, targets) in groups.items():
             t0 = time.monotonic()
-            prepare(cfg, results_dir, progress=args.progress, targets=sorted(targets))
+            prepare(cfg, results_dir, progress=args.progress, targets=sorted(targets), on_progress=on_progress)
             if args.progress:
                 print(f"prepared {key} for targets {', '.join(sorted(targets))} in "
                       f"{time.monotonic() - t0:.1f} s", flush=True)
@@ -362,7 +366,25 @@ def prepare_all(args: argparse.Namespace) -> int:
     except InputError as exc:
         print(f"error: {exc}", file=sys.stderr, flush=True)
         return EXIT_INPUT
+    finally:
+        if on_progress is not None:
+            on_progress.close()  # a stage left unfinished (an error, a stop) is not under way any more
     return 0
+
+
+def _preparation_progress(args: argparse.Namespace) -> Any:
+    """The progress callback of `prepare`: database records for `sweep status` and, with
+    --progress-lines, plain lines on stdout; None when there is nothing to tell."""
+    if args.db is None and not args.progress_lines:
+        return None
+    from sweep.execution.progress import PreparationProgress
+
+    db = None
+    if args.db is not None:
+        from sweep.db import ResultsDB
+
+        db = ResultsDB(args.db, migrate=False)  # the sweep that started us migrated it
+    return PreparationProgress(db, args.sweep, lines=sys.stdout if args.progress_lines else None)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -383,7 +405,12 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("prepare", help="prepare data, texts and embeddings for a list of configs")
     p.add_argument("--configs", required=True, help="JSON file: a list of run configs")
     p.add_argument("--results-dir", default="results")
-    p.add_argument("--progress", action=argparse.BooleanOptionalAction, default=True)
+    p.add_argument("--progress", action=argparse.BooleanOptionalAction, default=True,
+                   help="progress bars on a terminal")
+    p.add_argument("--db", default=None, help="record the progress in this results database (with --sweep)")
+    p.add_argument("--sweep", default=None, help="the sweep whose preparation this is")
+    p.add_argument("--progress-lines", action=argparse.BooleanOptionalAction, default=False,
+                   help="a plain progress line about every tenth of a stage or 30 s")
     return parser
 
 

@@ -31,6 +31,7 @@ from model.data.synthetic.render import SceneRenderer
 from model.data.synthetic.simulation import SceneState, simulate_scene
 from model.data.synthetic.world import drivable_mask_png, rasterize
 from model.errors import InputError
+from model.progress import ProgressFn, report
 
 COMPLETE_MARKER = "_complete.json"
 VAL_FRACTION = 0.2
@@ -132,11 +133,11 @@ def _scene_job(index: int, seed: int, width: int, height: int, root: str, cfg: S
 
 def generate(out_dir: Path, *, scenes: int = 100, seed: int = 0, image_width: int = 224, image_height: int = 128,
              workers: int | None = None, progress: bool = True, overwrite: bool = False,
-             cfg: SynthConfig | None = None) -> GenerationSummary:
+             cfg: SynthConfig | None = None, on_progress: ProgressFn | None = None) -> GenerationSummary:
     """Write a nuScenes root (version v1.0-synthetic) of `scenes` simulated scenes to out_dir.
 
     out_dir must not exist, or be empty, or overwrite=True (then it is replaced only once
-    the new root is complete)."""
+    the new root is complete). on_progress: see model.progress (stage "world", in scenes)."""
     cfg = cfg or SynthConfig()
     out_dir = Path(out_dir)
     _check(out_dir, scenes, seed, image_width, image_height, workers, overwrite)
@@ -147,7 +148,7 @@ def generate(out_dir: Path, *, scenes: int = 100, seed: int = 0, image_width: in
     try:
         for sub in [SYNTHETIC_VERSION, "maps", *(f"samples/{c}" for c in CAMERAS)]:
             (tmp / sub).mkdir(parents=True)
-        results = _run_scenes(tmp, scenes, seed, image_width, image_height, workers, progress, cfg)
+        results = _run_scenes(tmp, scenes, seed, image_width, image_height, workers, progress, cfg, on_progress)
         tables = static_tables(seed)
         for t in TABLES:
             tables.setdefault(t, [])
@@ -208,7 +209,7 @@ def _swap_into_place(tmp: Path, out_dir: Path) -> None:
 
 
 def _run_scenes(root: Path, scenes: int, seed: int, width: int, height: int, workers: int, progress: bool,
-                cfg: SynthConfig) -> list[dict]:
+                cfg: SynthConfig, on_progress: ProgressFn | None = None) -> list[dict]:
     console = Console(stderr=True)
     show = progress and console.is_terminal
     results: dict[int, dict] = {}
@@ -219,12 +220,14 @@ def _run_scenes(root: Path, scenes: int, seed: int, width: int, height: int, wor
         task = bar.add_task("scenes", total=scenes, images=0, rate=0.0)
         start = time.perf_counter()
         images = 0
+        report(on_progress, "world", 0, scenes)
 
         def done(r: dict) -> None:
             nonlocal images
             results[r["index"]] = r
             images += r["images"]
             bar.update(task, advance=1, images=images, rate=images / max(time.perf_counter() - start, 1e-6))
+            report(on_progress, "world", len(results), scenes)
 
         if workers == 1:
             for i in range(scenes):
