@@ -74,7 +74,7 @@ def tiny_grid(tmp_path_factory) -> str:
         data: {{source: nuscenes, dataroot: {root}, version: v1.0-tiny, image_width: 48, image_height: 32}}
         model: {{preset: tiny}}
         train: {{epochs: 3, batch_size: 4, warmup_iters: 2, num_threads: 1, eval_batch_size: 8}}
-        seeds: [0]
+        seeds: [SEED]
         baseline: LAW
         tables:
           t:
@@ -84,11 +84,14 @@ def tiny_grid(tmp_path_factory) -> str:
 
 
 class Run:
-    def __init__(self, tmp_path: Path, grid: str, results: Path):
+    """The grid's one run, with a seed of its own: each test has its own run folder in the
+    results folder the tests share (and so the prepared cache)."""
+
+    def __init__(self, tmp_path: Path, grid: str, results: Path, seed: int):
         self.tmp = tmp_path
         self.db_path = tmp_path / "results.db"
         self.url = f"sqlite:///{self.db_path}"
-        spec = load_grid_text(grid, "faults.yaml")
+        spec = load_grid_text(grid.replace("SEED", str(seed)), "faults.yaml")
         (self.spec,) = expand(spec)
         db = ResultsDB(self.url)
         db.register_sweep(spec, [self.spec])
@@ -161,7 +164,7 @@ def _resume_and_complete(run: Run, from_epoch: int) -> None:
 
 
 def test_sigterm_while_writing_a_checkpoint_finishes_it_then_cancels(tiny_grid, results, tmp_path):
-    run = Run(tmp_path, tiny_grid, results)
+    run = Run(tmp_path, tiny_grid, results, seed=0)
     p = run.start("pause")
     try:
         run.wait_for_marker(p)
@@ -182,7 +185,7 @@ def test_sigterm_while_writing_a_checkpoint_finishes_it_then_cancels(tiny_grid, 
 
 def test_a_checkpoint_write_outlasting_the_signal_deadline_is_dropped_and_the_last_kept(tiny_grid, results,
                                                                                            tmp_path):
-    run = Run(tmp_path, tiny_grid, results)
+    run = Run(tmp_path, tiny_grid, results, seed=1)
     p = run.start("pause")  # and the write never goes on: `go` is not made
     try:
         run.wait_for_marker(p)
@@ -200,7 +203,7 @@ def test_a_checkpoint_write_outlasting_the_signal_deadline_is_dropped_and_the_la
 
 
 def test_a_full_disk_fails_the_run_with_a_clear_error_and_corrupts_nothing(tiny_grid, results, tmp_path):
-    run = Run(tmp_path, tiny_grid, results)
+    run = Run(tmp_path, tiny_grid, results, seed=2)
     p = run.start("enospc")
     assert p.wait(timeout=500) == EXIT_FAILED, run.log.read_text()
     row = run.row()
