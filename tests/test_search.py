@@ -24,7 +24,7 @@ import yaml
 from sqlalchemy import create_engine, inspect
 
 from model.errors import InputError
-from sweep.db import VERSION_TABLE, ResultsDB
+from sweep.db import VERSION_TABLE, ResultsDB, alembic_config
 from sweep.grid import SearchRange, expand, load_grid, load_grid_text
 from sweep.search.pruning import TrialPruning
 from sweep.search.runner import CONFIRM_TABLE, best_settings
@@ -37,6 +37,12 @@ SMOKE = ROOT / "examples" / "smoke.yaml"
 TIMEOUT_S = 600
 
 optuna.logging.set_verbosity(optuna.logging.WARNING)
+
+
+def _head() -> str:
+    from alembic.script import ScriptDirectory
+
+    return ScriptDirectory.from_config(alembic_config()).get_current_head()
 
 
 def _smoke(path: Path, *, seeds, search: dict | None = None, **changes) -> Path:
@@ -67,7 +73,7 @@ def test_optuna_storage_and_results_tables_share_one_database(tmp_path: Path) ->
     study.add_trial(optuna.trial.create_trial(params={"x": 0.5}, distributions={
         "x": optuna.distributions.FloatDistribution(0, 1)}, value=1.0))
     db = ResultsDB(url)  # reopening migrates nothing and breaks nothing
-    assert db.current_revision() == "0001"
+    assert db.current_revision() == _head()
     engine = create_engine(url)
     with engine.connect() as conn:
         names = set(inspect(conn).get_table_names())
@@ -88,9 +94,9 @@ def test_database_from_before_the_version_table_rename_is_adopted(tmp_path: Path
     con.commit()
     con.close()
     db = ResultsDB(url)
-    assert db.current_revision() == "0001"
+    assert db.current_revision() == _head()
     optuna.create_study(study_name="s", storage=optuna_storage(url))  # Optuna can now own alembic_version
-    assert ResultsDB(url).current_revision() == "0001"
+    assert ResultsDB(url).current_revision() == _head()
 
 
 def test_in_memory_database_is_refused() -> None:
