@@ -42,6 +42,11 @@ class DataConfig:
     # Model input resolution per camera; the prepared cache stores images at this size.
     image_width: int = 112
     image_height: int = 64
+    # How a camera image becomes image_width x image_height: "stretch" resizes it to exactly
+    # that; "scale_pad" (LAW's input) scales it by image_width / its width, keeping the aspect
+    # (nuScenes 1600x900 by 0.4 to 640x360), and zero-pads the bottom rows (to 640x384): the
+    # model sets them to 0 after the ImageNet normalisation, as mmdet's padding does.
+    image_resize: Literal["stretch", "scale_pad"] = "stretch"
     # Keyframes between the current frame and the world model's target frame (LAW: 3 = 1.5 s).
     target_horizon: int = 3
 
@@ -72,11 +77,22 @@ class ModelConfig:
     # Architecture sizes (model/presets.py): "tiny" (tests), "small" (the default study on
     # CPU, 112x64 inputs), "paper" (LAW's sizes; needs data.image_width 640, image_height 384).
     preset: Literal["tiny", "small", "paper"] = "small"
+    # The image backbone; None: the preset's (paper: swin_t; tiny/small: compact_cnn).
+    backbone: Literal["compact_cnn", "resnet50", "swin_t"] | None = None
+    # An ImageNet-1k checkpoint for swin_t (official or timm layout) or resnet50
+    # (torchvision/timm layout), read from this local file; None: random initialisation.
+    backbone_weights: str | None = None
+    # LAW's PETR-style "petr3d" (needs the cameras' calibration, which the prepared cache
+    # keeps) or a "learned" table; None: the preset's (paper: petr3d; tiny/small: learned).
+    position_embedding: Literal["learned", "petr3d"] | None = None
 
 
 @dataclass
 class TrainConfig:
-    """Optimisation (LAW: AdamW, backbone lr x0.1, cosine with linear warm-up, clip 35)."""
+    """Optimisation (LAW: AdamW, backbone lr x0.1, cosine with linear warm-up, clip 35).
+
+    `train.recipe: law` in a configuration sets LAW's values (model/recipes.py).
+    """
 
     # Defaults: the `small` preset on the built-in data within minutes on one CPU core
     # (benchmarks/bench_train.py; LAW itself: 12 epochs, batch 8, lr 5e-5 on a pretrained Swin-T).
@@ -120,7 +136,13 @@ class RunConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any] | None) -> "RunConfig":
-        return _from_dict(cls, d or {}, "")
+        """`train.recipe` (model/recipes.py) is resolved here into the train values it stands for."""
+        from model.recipes import resolve_recipe
+
+        d = dict(d or {})
+        if "train" in d:
+            d["train"] = resolve_recipe(d["train"])
+        return _from_dict(cls, d, "")
 
     def to_dict(self) -> dict[str, Any]:
         return _to_plain(dataclasses.asdict(self))

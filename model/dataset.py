@@ -18,6 +18,7 @@ import torch
 from torch import Tensor
 
 from model.law import FramePairTargets
+from model.petr_position import CameraCalibration
 
 
 @dataclass
@@ -26,9 +27,15 @@ class FramePairBatch:
     images: Tensor  # uint8 [B, 6, H, W, 3], frame t
     target_images: Tensor  # uint8 [B, 6, H, W, 3], frame t+1
     targets: FramePairTargets
+    calibration: CameraCalibration | None = None  # frame t's cameras
+    target_calibration: CameraCalibration | None = None  # frame t+1's
 
     def __len__(self) -> int:
         return len(self.frame_index)
+
+
+def _slice(calibration: CameraCalibration, part: slice) -> CameraCalibration:
+    return CameraCalibration(calibration.intrinsics[part], calibration.camera_to_ego[part])
 
 
 def gather_rows(array: np.ndarray, index: np.ndarray) -> np.ndarray:
@@ -87,9 +94,18 @@ class FramePairDataset(torch.utils.data.Dataset):
         # One read of the memmap for both frames of every pair (neighbours share frames).
         images = torch.from_numpy(gather_rows(self.cache.images, np.concatenate([frames, target_frames])))
         b = len(frames)
-        return FramePairBatch(frames, images[:b], images[b:], self.targets(positions))
+        calibration = frame_calibration(self.cache, np.concatenate([frames, target_frames]))
+        return FramePairBatch(frames, images[:b], images[b:], self.targets(positions),
+                              _slice(calibration, slice(0, b)), _slice(calibration, slice(b, None)))
 
 
 def frame_images(cache: Any, frames: np.ndarray) -> Tensor:
     """uint8 images of single frames [n, 6, H, W, 3] (evaluation: the current frame only)."""
     return torch.from_numpy(gather_rows(cache.images, np.asarray(frames, dtype=np.int64)))
+
+
+def frame_calibration(cache: Any, frames: np.ndarray) -> CameraCalibration:
+    """The cameras' calibration of frames [n, 6, 3, 3] and [n, 6, 4, 4]."""
+    frames = np.asarray(frames, dtype=np.int64)
+    return CameraCalibration(torch.from_numpy(np.asarray(cache.intrinsics)[frames].astype(np.float32)),
+                             torch.from_numpy(np.asarray(cache.camera_to_ego)[frames].astype(np.float32)))

@@ -26,6 +26,7 @@ def inference_state(model: GroundedLAW | LAW) -> dict:
         "architecture": law.arch.to_dict(),
         "image_height": law.image_height,
         "image_width": law.image_width,
+        "content_height": law.vision_encoder.content_height,
         "state_dict": {k: v.detach().cpu().clone() for k, v in law.state_dict().items()},
     }
 
@@ -49,6 +50,7 @@ def load_inference_model(path: Path, map_location: str | torch.device = "cpu") -
         raise InputError(f"{path}: not a readable exported model ({exc})") from exc
     if not isinstance(state, dict) or state.get("format") != EXPORT_FORMAT:
         raise InputError(f"{path}: not an exported LAW model (format {EXPORT_FORMAT!r} expected)")
-    law = LAW(LawArchitecture.from_dict(state["architecture"]), state["image_height"], state["image_width"])
+    law = LAW(LawArchitecture.from_dict(state["architecture"]), state["image_height"], state["image_width"],
+              state.get("content_height"))
     law.load_state_dict(state["state_dict"], strict=True)
     return law.eval()

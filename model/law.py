@@ -21,16 +21,16 @@ not, which would let samples near a scene's end weigh less).
 "Frame t+1" is the world model's target frame, `target_horizon` keyframes later (LAW: 3);
 when it lies outside the scene the data duplicates the current frame, as LAW does.
 
-Position embedding: LAW adds a PETR-style 3D embedding (camera rays through 64 depth bins
-to 61.2 m, which needs each camera's intrinsics and extrinsics). Here every image token gets
-a learned embedding factorised as row + column + camera (`CameraPositionEmbedding`): it
-tells the view queries where a token lies in which camera, without the geometry. The
-prepared data keeps no calibration, and the cameras' rigs are fixed per dataset, so a learned
-per-camera embedding can absorb the fixed geometry; what it cannot express is a change of rig.
+Position embedding (`model.position_embedding`): `petr3d`, LAW's PETR-style 3D embedding of
+each token's camera ray (model/petr_position.py; the default of `paper`), which reads every
+frame's camera calibration; or `learned`, a table factorised as row + column + camera
+(`CameraPositionEmbedding`; tiny/small), which tells the view queries where a token lies in
+which camera without the geometry: with a rig fixed per dataset it can absorb the geometry,
+but not a change of rig.
 
-Backbones: `compact_cnn` (tiny/small) and a plain-torch ResNet-50 (paper; LAW uses Swin-T,
-same stride 32, stage-4 only). Written here because torchvision does not import beside the
-installed torch.
+Backbones: `compact_cnn` (tiny/small), Swin-T (paper, as LAW; model/backbones/swin.py) and a
+plain-torch ResNet-50 (on request), each used at its last stage only (stride 32 for both
+large ones). Written here because torchvision does not import beside the installed torch.
 """
 
 from __future__ import annotations
@@ -41,9 +41,11 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from model.backbones.swin import swin_t
 from model.data.records import CAMERAS, COMMANDS, FUTURE_STEPS
 from model.errors import InputError
 from model.grouped_transformer import GroupedDecoder
+from model.petr_position import CameraCalibration, Petr3DPositionEmbedding
 from model.presets import LawArchitecture
 
 NUM_CAMERAS = len(CAMERAS)
@@ -171,6 +173,8 @@ def build_backbone(arch: LawArchitecture) -> nn.Module:
         return CompactCNN(arch.compact_stem_channels, arch.compact_stem_stride, arch.compact_channels, arch.compact_refine_convs)
     if arch.backbone == "resnet50":
         return ResNet50()
+    if arch.backbone == "swin_t":
+        return swin_t(drop=arch.backbone_dropout, drop_path=arch.backbone_drop_path)
     raise ValueError(f"unknown backbone {arch.backbone!r}")
 
 
@@ -196,8 +200,10 @@ def _decoder(arch: LawArchitecture, layers: int, groups: int = 1) -> GroupedDeco
 class VisionEncoder(nn.Module):
     """E_vis: multi-view uint8 images I_t [B, 6, H, W, 3] -> visual latents V_t [B, L, D]."""
 
-    def __init__(self, arch: LawArchitecture, image_height: int, image_width: int):
+    def __init__(self, arch: LawArchitecture, image_height: int, image_width: int, content_height: int | None = None):
         super().__init__()
+        # Rows from content_height down are padding (data.image_resize "scale_pad").
+        self.content_height = image_height if content_height is None else int(content_height)
         self.backbone = build_backbone(arch)
         rows, cols = self.backbone.output_size(image_height, image_width)
         if rows < 1 or cols < 1:
@@ -205,7 +211,11 @@ class VisionEncoder(nn.Module):
         self.token_rows, self.token_cols = rows, cols
         # LAW: a per-pixel Linear from the backbone's last stage to D.
         self.projection = nn.Linear(self.backbone.out_channels, arch.latent_dim)
-        self.position = CameraPositionEmbedding(rows, cols, arch.latent_dim)
+        if arch.position_embedding == "petr3d":
+            stride = -(-image_height // rows)  # the backbone's: 32 for Swin-T and ResNet-50
+            self.position: nn.Module = Petr3DPositionEmbedding(rows, cols, stride, arch.latent_dim)
+        else:
+            self.position = CameraPositionEmbedding(rows, cols, arch.latent_dim)
         self.view_queries = nn.Parameter(torch.randn(NUM_CAMERAS, arch.queries_per_camera, arch.latent_dim) * 0.02)
         # One decoder per camera, as LAW, all six run as one grouped computation.
         self.view_decoders = _decoder(arch, arch.view_decoder_layers, groups=NUM_CAMERAS)
@@ -216,18 +226,30 @@ class VisionEncoder(nn.Module):
     def num_latents(self) -> int:
         return NUM_CAMERAS * self.view_queries.shape[1]
 
-    def forward(self, images: Tensor) -> Tensor:
+    def position_embedding(self, calibration: CameraCalibration | None) -> Tensor:
+        """[B or 1, cameras, rows * cols, D]."""
+        if isinstance(self.position, Petr3DPositionEmbedding):
+            if calibration is None:
+                raise InputError("the petr3d position embedding needs each camera's calibration")
+            return self.position(calibration.intrinsics, calibration.camera_to_ego)
+        return self.position()[None]
+
+    def forward(self, images: Tensor, calibration: CameraCalibration | None = None) -> Tensor:
         batch, cameras, height, width, _ = images.shape
         # uint8 straight from the cache, normalised here (or by the backbone's first layer) so
         # that the model takes what the data holds. Converting in the stored HWC layout and then
         # viewing it as NCHW gives a channels-last tensor without a copy: oneDNN's native
         # layout, markedly faster on CPU.
         x = images.reshape(batch * cameras, height, width, 3).float()
-        if not getattr(self.backbone, "takes_raw_pixels", False):
+        raw = getattr(self.backbone, "takes_raw_pixels", False)
+        if not raw:
             x = x.sub_(self.mean).mul_(self.inv_std)
+        if self.content_height < height:
+            # Padding is 0 after the ImageNet normalisation, as in LAW: the mean colour in raw pixels.
+            x[:, self.content_height :] = self.mean if raw else 0.0
         features = self.backbone(x.permute(0, 3, 1, 2))  # [B*6, C, rows, cols]
         tokens = self.projection(features.flatten(2).transpose(1, 2))  # [B*6, rows*cols, D]
-        tokens = tokens.view(batch, cameras, tokens.shape[1], tokens.shape[2]) + self.position()[None]
+        tokens = tokens.view(batch, cameras, tokens.shape[1], tokens.shape[2]) + self.position_embedding(calibration)
         queries = self.view_queries[:, None].expand(-1, batch, -1, -1)  # [cameras, B, Q, D]
         latents = self.view_decoders(queries, tokens.transpose(0, 1))  # [cameras, B, Q, D]
         return latents.transpose(0, 1).flatten(1, 2)  # [B, L, D], cameras in records.CAMERAS order
@@ -315,11 +337,11 @@ class LatentWorldModel(nn.Module):
 class LAW(nn.Module):
     """The inference model: E_vis, D_wp (and LAW's own world-model branch, used in training)."""
 
-    def __init__(self, arch: LawArchitecture, image_height: int, image_width: int):
+    def __init__(self, arch: LawArchitecture, image_height: int, image_width: int, content_height: int | None = None):
         super().__init__()
         self.arch = arch
         self.image_height, self.image_width = image_height, image_width
-        self.vision_encoder = VisionEncoder(arch, image_height, image_width)
+        self.vision_encoder = VisionEncoder(arch, image_height, image_width, content_height)
         self.waypoint_decoder = WaypointDecoder(arch)
         self.action_aware_latents = ActionAwareLatents(arch)
         self.world_model = LatentWorldModel(arch)
@@ -331,9 +353,9 @@ class LAW(nn.Module):
         """V^_{t+1} = F_WM(A_t)."""
         return self.world_model(self.action_aware_latents(visual_latents, waypoint_offsets))
 
-    def forward(self, images: Tensor, command: Tensor) -> Tensor:
+    def forward(self, images: Tensor, command: Tensor, calibration: CameraCalibration | None = None) -> Tensor:
         """LAW at test time: the current frame only -> absolute waypoints [B, 6, 2]."""
-        return offsets_to_waypoints(self.plan_offsets(self.vision_encoder(images), command))
+        return offsets_to_waypoints(self.plan_offsets(self.vision_encoder(images, calibration), command))
 
 
 # --------------------------------------------------------------------------------------------
@@ -361,9 +383,10 @@ class GroundedLAW(nn.Module):
         self.alignment_head = alignment_head
 
 
-def build_model(arch: LawArchitecture, image_height: int, image_width: int, text_dim: int | None) -> GroundedLAW:
+def build_model(arch: LawArchitecture, image_height: int, image_width: int, text_dim: int | None,
+                content_height: int | None = None) -> GroundedLAW:
     """LAW first, then the head: for a given torch seed LAW's initial weights do not depend on the target."""
-    law = LAW(arch, image_height, image_width)
+    law = LAW(arch, image_height, image_width, content_height)
     head = AlignmentHead(arch.latent_dim, arch.alignment_hidden_dim, text_dim) if text_dim else None
     return GroundedLAW(law, head)
 
@@ -476,9 +499,16 @@ def objective_from_latents(
 
 
 def training_objective(
-    model: GroundedLAW, images: Tensor, target_images: Tensor, targets: FramePairTargets, weights: LossWeights
+    model: GroundedLAW,
+    images: Tensor,
+    target_images: Tensor,
+    targets: FramePairTargets,
+    weights: LossWeights,
+    calibration: CameraCalibration | None = None,
+    target_calibration: CameraCalibration | None = None,
 ) -> LossTerms:
     """One training step's loss: both frames go through E_vis in one batch, as LAW does."""
     batch = images.shape[0]
-    latents = model.law.vision_encoder(torch.cat([images, target_images], dim=0))
+    both = None if calibration is None else CameraCalibration.cat([calibration, target_calibration])
+    latents = model.law.vision_encoder(torch.cat([images, target_images], dim=0), both)
     return objective_from_latents(model, latents[:batch], latents[batch:], targets, weights)

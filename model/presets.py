@@ -2,17 +2,17 @@
 
 A preset fixes the architecture only; the input resolution is DataConfig.image_width/height
 (the prepared cache stores images at that size). The `paper` preset is LAW's perception-free
-model: 640x384 inputs (nuScenes 1600x900 scaled by 0.4 and padded), a stride-32 backbone
-(ResNet-50 here; LAW uses Swin-T) whose last stage is projected to 256 channels, giving a
-12x20 token map per camera, and 6 view queries of 256 dims per camera (36 latents). A run
-with the `paper` preset needs `data.image_width: 640` and `data.image_height: 384`;
-`check_input_size` says so when they differ.
+model: 640x384 inputs (nuScenes 1600x900 scaled by 0.4 and padded), Swin-T (stride 32;
+ResNet-50 on request) whose last stage is projected to 256 channels, giving a 12x20 token map
+per camera, and 6 view queries of 256 dims per camera (36 latents). A run with the `paper`
+preset needs `data.image_width: 640` and `data.image_height: 384`; `check_input_size` says so
+when they differ. `model.backbone` replaces a preset's backbone (`resolve_architecture`).
 """
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
-from typing import Literal
+from dataclasses import asdict, dataclass, replace
+from typing import Any, Literal
 
 from model.errors import InputError
 
@@ -22,13 +22,19 @@ class LawArchitecture:
     """Every size of LAW and of the alignment head; names follow reference/law.md."""
 
     name: str
-    backbone: Literal["compact_cnn", "resnet50"]
+    backbone: Literal["compact_cnn", "resnet50", "swin_t"]
     # compact_cnn only: a stride-`compact_stem_stride` patchify stem, one stride-2 3x3 conv
     # per entry of `compact_channels`, then `compact_refine_convs` stride-1 3x3 convs.
     compact_stem_channels: int = 24
     compact_stem_stride: int = 4
     compact_channels: tuple[int, ...] = (48, 64)
     compact_refine_convs: int = 1
+    # "learned": a row + column + camera table; "petr3d": LAW's 3D embedding of camera rays.
+    position_embedding: Literal["learned", "petr3d"] = "learned"
+    # swin_t only: dropout after the patch embedding and in attention/MLP outputs, and the
+    # largest stochastic-depth rate (LAW's Video Swin-T settings).
+    backbone_dropout: float = 0.2
+    backbone_drop_path: float = 0.1
     latent_dim: int = 256  # D: width of the image tokens, latents, decoders
     queries_per_camera: int = 6  # view queries per camera; L = 6 cameras x this
     heads: int = 8
@@ -66,6 +72,8 @@ PRESETS: dict[str, LawArchitecture] = {
         heads=2,
         ffn_dim=32,
         dropout=0.0,
+        backbone_dropout=0.0,
+        backbone_drop_path=0.0,
         world_model_layers=1,
         alignment_hidden_dim=32,
     ),
@@ -86,10 +94,11 @@ PRESETS: dict[str, LawArchitecture] = {
         dropout=0.1,
         alignment_hidden_dim=128,
     ),
-    # LAW's perception-free model (reference/law.md), ResNet-50 in place of Swin-T.
+    # LAW's perception-free model (reference/law.md).
     "paper": LawArchitecture(
         name="paper",
-        backbone="resnet50",
+        backbone="swin_t",
+        position_embedding="petr3d",
         latent_dim=256,
         queries_per_camera=6,
         heads=8,
@@ -107,6 +116,16 @@ def architecture(preset: str) -> LawArchitecture:
         return PRESETS[preset]
     except KeyError:
         raise InputError(f"model.preset: unknown preset {preset!r} (known: {', '.join(PRESETS)})") from None
+
+
+def resolve_architecture(model_cfg: Any) -> LawArchitecture:
+    """The preset named by a ModelConfig, with its `backbone` and `position_embedding` where given."""
+    arch = architecture(model_cfg.preset)
+    if model_cfg.backbone is not None:
+        arch = replace(arch, backbone=model_cfg.backbone)
+    if model_cfg.position_embedding is not None:
+        arch = replace(arch, position_embedding=model_cfg.position_embedding)
+    return arch
 
 
 def check_input_size(arch: LawArchitecture, image_width: int, image_height: int) -> None:

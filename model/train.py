@@ -35,7 +35,8 @@ import torch
 
 from model.atomic_file import atomic_open, write_atomic
 from model.config import RunConfig, TrainConfig
-from model.dataset import FramePairDataset, frame_images
+from model import distributed as ddp
+from model.dataset import FramePairDataset, frame_calibration, frame_images
 from model.errors import DataError, InputError
 from model.export import export_inference_model
 from model.grounding import FLOOR_KEY, alignment_outputs, grounding_metrics, loss_sg_floor
@@ -43,13 +44,16 @@ from model.law import (
     LOSS_KEYS,
     FramePairTargets,
     GroundedLAW,
+    LossTerms,
     LossWeights,
     build_model,
     objective_from_latents,
     offsets_to_waypoints,
     training_objective,
+    waypoints_to_offsets,
 )
-from model.presets import architecture, check_input_size
+from model.backbones.pretrained import load_backbone_weights
+from model.presets import check_input_size, resolve_architecture
 
 CHECKPOINT_FORMAT = "sgsweep-train-checkpoint-v1"
 CHECKPOINT_DIR = "checkpoints"
@@ -315,8 +319,9 @@ def evaluate(
     chunks = []
     for start in range(0, len(encoded), batch_size):
         images = frame_images(cache, encoded[start : start + batch_size]).to(device, non_blocking=True)
+        calibration = frame_calibration(cache, encoded[start : start + batch_size]).to(device)
         with autocast:
-            chunks.append(model.law.vision_encoder(images).float())
+            chunks.append(model.law.vision_encoder(images, calibration).float())
     latents = torch.cat(chunks)
     row_t = torch.from_numpy(np.searchsorted(encoded, frames)).to(device)
     row_next = torch.from_numpy(np.searchsorted(encoded, target_frames)).to(device)
@@ -408,20 +413,45 @@ def train(
     on_progress: Callable[[Progress], None] | None = None,
     device: str | None = None,
     progress: bool = False,
+    world_size: int = 1,
+    distributed: ddp.DistributedContext | None = None,
 ) -> TrainResult:
-    """Train `cfg` in `run_dir` (resuming from its checkpoint) and evaluate it every epoch."""
+    """Train `cfg` in `run_dir` (resuming from its checkpoint) and evaluate it every epoch.
+
+    world_size > 1 trains on that many ranks (model/distributed.py): this process is rank 0
+    and keeps the callbacks; `train.batch_size` stays the global batch. `distributed` is
+    this process's place among the ranks (default: torchrun's environment, else one rank).
+    """
     cfg.validate()
     _check_train_config(cfg.train)
-    arch = architecture(cfg.model.preset)
+    if distributed is None and world_size > 1:
+        child = {"cfg": cfg, "run_dir": run_dir, "results_dir": results_dir, "device": device}
+        return ddp.launch(train, world_size, {**child, "on_evaluation": on_evaluation, "on_progress": on_progress,
+                                              "progress": progress}, child)
+    ctx = distributed or ddp.context_from_env()
+    arch = resolve_architecture(cfg.model)
     check_input_size(arch, cfg.data.image_width, cfg.data.image_height)
-    torch_device = _resolve_device(device)
-    run_dir = Path(run_dir)
+    torch_device = ddp.rank_device(ctx, _resolve_device(device))
+    ddp.init_process_group(ctx, torch_device)
+    try:
+        return _train(cfg, arch, Path(run_dir), Path(results_dir), on_evaluation, on_progress, torch_device,
+                      progress and ctx.is_main, ctx)
+    finally:
+        ddp.destroy_process_group(ctx)
+
+
+def _train(cfg: RunConfig, arch, run_dir: Path, results_dir: Path, on_evaluation, on_progress,
+           torch_device: torch.device, progress: bool, ctx: ddp.DistributedContext) -> TrainResult:
     started = time.perf_counter()
     cpu_started = time.process_time()
 
     from model.prepare import prepare
 
-    data = prepare(cfg, Path(results_dir), progress=progress)
+    if not ctx.is_main:
+        ddp.barrier(ctx)  # rank 0 prepares (if anything is left to prepare); the others then only read
+    data = prepare(cfg, results_dir, progress=progress)
+    if ctx.is_main:
+        ddp.barrier(ctx)
     cache = data.cache
     aligned = cfg.uses_alignment
     embeddings = data.embeddings_for(cfg.target) if aligned else None
@@ -445,7 +475,14 @@ def train(
     with _torch_settings(tc.num_threads, deterministic=torch_device.type == "cpu"):
         _seed_everything(cfg.seed)
         model = build_model(arch, cfg.data.image_height, cfg.data.image_width,
-                            embeddings.shape[1] if embeddings is not None else None).to(torch_device)
+                            embeddings.shape[1] if embeddings is not None else None,
+                            content_height=cache.image_content_height)
+        if cfg.model.backbone_weights:
+            load_backbone_weights(model.law.vision_encoder.backbone, cfg.model.backbone_weights, arch.backbone)
+        model = model.to(torch_device)
+        ddp.broadcast_parameters(model, ctx)
+        if ctx.rank > 0:
+            torch.manual_seed(ddp.rank_seed(cfg.seed, ctx.rank))
         optimiser = _optimiser(model, tc)
         schedule = WarmupCosine(tc.epochs * steps_per_epoch, tc.warmup_iters, tc.warmup_ratio, tc.min_lr_ratio)
         scheduler = torch.optim.lr_scheduler.LambdaLR(optimiser, schedule)
@@ -457,11 +494,15 @@ def train(
             model.load_state_dict(state["model"])
             optimiser.load_state_dict(state["optimizer"])
             scheduler.load_state_dict(state["scheduler"])
-            _set_rng_state(state["rng"])
+            rank_states = state.get("rng_ranks") or [state["rng"]]
+            if len(rank_states) == ctx.world_size:
+                _set_rng_state(rank_states[ctx.rank])
+            elif ctx.is_main:  # written by another number of ranks: the others keep their fresh seeds
+                _set_rng_state(state["rng"])
             start_epoch, step = state["epoch"], state["step"]
             history = [Evaluation(**e) for e in state["history"]]
             resumed_from = start_epoch
-        else:
+        elif ctx.is_main:
             write_atomic(run_dir / "config.json", json.dumps(cfg.to_dict(), indent=2, sort_keys=True))
 
         timings = {"data": 0.0, "forward": 0.0, "backward": 0.0, "optimiser": 0.0, "evaluation": 0.0}
@@ -475,13 +516,22 @@ def train(
                 epoch_timings = dict.fromkeys(("data", "forward", "backward", "optimiser"), 0.0)
                 for i, start in enumerate(range(0, len(order), tc.batch_size)):
                     t0 = time.perf_counter()
-                    batch = dataset.batch(order[start : start + tc.batch_size])
+                    global_positions = order[start : start + tc.batch_size]
+                    positions = ddp.shard(global_positions, ctx)
+                    # A rank left without pairs (a last batch smaller than the ranks) runs one
+                    # pair at weight 0, so that every rank takes part in the same collectives.
+                    batch = dataset.batch(positions if len(positions) else global_positions[:1])
                     images = batch.images.to(torch_device, non_blocking=True)
                     target_images = batch.target_images.to(torch_device, non_blocking=True)
                     targets = batch.targets.to(torch_device)
                     t1 = time.perf_counter()
                     with torch.autocast("cuda", dtype=torch.bfloat16) if amp else nullcontext():
-                        terms = training_objective(model, images, target_images, targets, weights)
+                        terms = training_objective(model, images, target_images, targets, weights,
+                                                   batch.calibration.to(torch_device),
+                                                   batch.target_calibration.to(torch_device))
+                    loss = terms.total
+                    if ctx.enabled:
+                        loss, terms = ddp_global_loss(terms, targets, weights, len(positions), len(global_positions), ctx)
                     t2 = time.perf_counter()
                     step += 1
                     if not torch.isfinite(terms.total):
@@ -497,7 +547,8 @@ def train(
                             timings=timings,
                         )
                     optimiser.zero_grad(set_to_none=True)
-                    terms.total.backward()
+                    loss.backward()
+                    ddp.sum_gradients(model, ctx)
                     t3 = time.perf_counter()
                     if tc.grad_clip > 0:
                         grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip)
@@ -512,7 +563,7 @@ def train(
                         epoch_timings[key] += dt
                         timings[key] += dt
                     done = i + 1
-                    if done % tc.progress_every_steps == 0 or done == steps_per_epoch:
+                    if ctx.is_main and (done % tc.progress_every_steps == 0 or done == steps_per_epoch):
                         report = Progress(
                             epoch=epoch + 1, epochs=tc.epochs, step=done, steps_per_epoch=steps_per_epoch,
                             losses=terms.as_floats(), global_step=step, timings=dict(epoch_timings),
@@ -522,6 +573,14 @@ def train(
                         if on_progress is not None:
                             on_progress(report)
 
+                if ctx.enabled:
+                    rank_rng = ddp.all_gather_objects(_rng_state(), ctx)
+                    if not ctx.is_main:  # rank 0 evaluates, calls back and writes; the others wait
+                        if ddp.broadcast_object(None, ctx) == "stop":
+                            # Rank 0 raises StopTraining to its caller; a child just ends (its result is not read).
+                            return TrainResult("completed", epoch + 1, {}, time.perf_counter() - started, history=history)
+                        history.append(Evaluation(epoch=epoch + 1, split="val", metrics={}))
+                        continue
                 t_eval = time.perf_counter()
                 metrics = evaluate(model, cache, val_frames, embeddings, weights, device=torch_device,
                                    batch_size=eval_batch_frames(cfg), amp=amp) | floor
@@ -531,10 +590,17 @@ def train(
                 final_metrics = metrics
                 bar.evaluated(evaluation)
                 if on_evaluation is not None:
-                    on_evaluation(evaluation)  # StopTraining propagates: nothing more is saved
-                _save_checkpoint(run_dir, cfg, model, optimiser, scheduler, epoch + 1, step, history)
+                    try:
+                        on_evaluation(evaluation)  # StopTraining propagates: nothing more is saved
+                    except StopTraining:
+                        ddp.broadcast_object("stop", ctx)
+                        raise
+                _save_checkpoint(run_dir, cfg, model, optimiser, scheduler, epoch + 1, step, history,
+                                 rank_rng if ctx.enabled else None)
+                ddp.broadcast_object("go", ctx)
 
-        export_inference_model(model, run_dir / EXPORTED_MODEL)
+        if ctx.is_main:
+            export_inference_model(model, run_dir / EXPORTED_MODEL)
     # CPU time of the process: on a shared machine it says what the run costs on a core of its own.
     timings["cpu"] = time.process_time() - cpu_started
     return TrainResult(
@@ -548,8 +614,34 @@ def train(
     )
 
 
+def ddp_global_loss(terms, targets: FramePairTargets, weights: LossWeights, pairs: int, global_pairs: int,
+                    ctx: ddp.DistributedContext):
+    """This rank's share of the global batch's loss (model/distributed.py), and the global loss terms.
+
+    The ranks' shares sum to the loss of the whole batch: the trajectory L1 (a sum over known
+    offset elements divided by their count) weighs by the rank's share of the known elements,
+    every other term (a mean over pairs) by its share of the pairs.
+    """
+    known = torch.stack([waypoints_to_offsets(targets.ego_future, targets.ego_future_mask)[1].sum(),
+                         waypoints_to_offsets(targets.target_ego_future, targets.target_ego_future_mask)[1].sum()])
+    known = known.sum().float() if pairs else known.new_zeros(()).float()
+    total_known = ddp.all_reduce_sum(known.detach().reshape(1), ctx)[0].clamp(min=1.0)
+    pair_share = pairs / global_pairs
+    trajectory_share = known / total_known
+    loss = pair_share * terms.total + weights.trajectory * terms.trajectory * (trajectory_share - pair_share)
+    parts = [loss, terms.trajectory * trajectory_share, terms.world_model * pair_share]
+    optional = [t for t in (terms.scene_graph, terms.temporal) if t is not None]
+    parts += [t * pair_share for t in optional]
+    summed = ddp.all_reduce_sum(torch.stack([p.detach().float() for p in parts]), ctx)
+    it = iter(summed[3:])
+    global_terms = LossTerms(summed[0], summed[1], summed[2],
+                             next(it) if terms.scene_graph is not None else None,
+                             next(it) if terms.temporal is not None else None)
+    return loss, global_terms
+
+
 def _save_checkpoint(run_dir: Path, cfg: RunConfig, model, optimiser, scheduler, epoch: int, step: int,
-                     history: list[Evaluation]) -> None:
+                     history: list[Evaluation], rank_rng: list | None = None) -> None:
     state = {
         "format": CHECKPOINT_FORMAT,
         "config": cfg.to_dict(),
@@ -558,9 +650,11 @@ def _save_checkpoint(run_dir: Path, cfg: RunConfig, model, optimiser, scheduler,
         "model": model.state_dict(),
         "optimizer": optimiser.state_dict(),
         "scheduler": scheduler.state_dict(),
-        "rng": _rng_state(),
+        "rng": _rng_state() if rank_rng is None else rank_rng[0],
         "history": [asdict(e) for e in history],
     }
+    if rank_rng is not None:
+        state["rng_ranks"] = rank_rng  # rank r resumes from rank_rng[r]
     _save_atomic(state, Path(run_dir) / CHECKPOINT_DIR / f"epoch-{epoch:04d}.pt")
     for _, old in checkpoint_paths(run_dir)[cfg.train.keep_checkpoints :]:
         old.unlink(missing_ok=True)

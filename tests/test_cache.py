@@ -348,3 +348,61 @@ def test_a_mini_root_is_cached_with_the_devkits_mini_splits(tmp_path):
     split_scenes = {split: {cache.frame_meta(i)["scene_name"] for i in cache.indices(split)} for split in ("train", "val")}
     assert split_scenes == {"train": {"scene-0061"}, "val": {"scene-0103"}}
     assert len(cache.indices("train")) == 8 and len(cache.indices("val")) == 5
+
+
+# -- LAW's input: scale and pad; camera calibration -----------------------------------------
+
+
+def test_cache_keeps_each_cameras_calibration_at_model_resolution(built, tiny_root):
+    cache, _ = built
+    from loader_tiny_root import IMAGE_HEIGHT, IMAGE_WIDTH
+
+    assert cache.intrinsics.shape == (13, 6, 3, 3) and cache.camera_to_ego.shape == (13, 6, 4, 4)
+    k = np.array([[40.0, 0.0, 24.0], [0.0, 40.0, 13.5], [0.0, 0.0, 1.0]])
+    k[0] *= W / IMAGE_WIDTH
+    k[1] *= H / IMAGE_HEIGHT
+    np.testing.assert_allclose(cache.intrinsics[3, 2], k, rtol=1e-6)
+    # The tiny root's cameras look along ego +x from (1, 0, 1.5) (camera ego pose = keyframe's).
+    to_ego = cache.camera_to_ego[0, 0]
+    np.testing.assert_allclose(to_ego[:3, 2], [1.0, 0.0, 0.0], atol=1e-6)
+    np.testing.assert_allclose(to_ego[:3, 3], [1.0, 0.0, 1.5], atol=1e-5)
+    assert cache.image_content_height == H
+
+
+def test_scale_pad_keeps_the_aspect_and_pads_the_bottom(tiny_root, tmp_path):
+    from loader_tiny_root import IMAGE_HEIGHT, IMAGE_WIDTH
+
+    height = 12  # the tiny root's 16:9 images at width 16 are 9 rows: 3 rows of padding
+    cache = prepare_cache(tiny_config(tiny_root, image_height=height, image_resize="scale_pad"), tmp_path,
+                          progress=False, workers=1)
+    content = round(IMAGE_HEIGHT * W / IMAGE_WIDTH)
+    assert cache.image_content_height == content == 9
+    frames = load_frames(tiny_root, VERSION, progress=False)
+    with Image.open(frames[5].image_paths["CAM_BACK"]) as im:
+        expected = np.asarray(im.convert("RGB").resize((W, content), Image.Resampling.BILINEAR))
+    np.testing.assert_array_equal(cache.images[5, 3, :content], expected)
+    assert not cache.images[:, :, content:].any()
+    scale = W / IMAGE_WIDTH  # one factor for both axes
+    np.testing.assert_allclose(cache.intrinsics[0, 0, :2, :], np.array([[40.0, 0, 24], [0, 40, 13.5]]) * scale,
+                               rtol=1e-6)
+    fields = cache_key_fields(tiny_config(tiny_root, image_height=height, image_resize="scale_pad"), tiny_root, VERSION)
+    assert fields["image_resize"] == "scale_pad" and fields["format_version"] >= 2
+    with pytest.raises(DataError, match="more than data.image_height 8"):
+        prepare_cache(tiny_config(tiny_root, image_height=8, image_resize="scale_pad"), tmp_path, progress=False,
+                      workers=1)
+
+
+def test_synthetic_world_writes_the_same_calibration(synthetic_root, tmp_path):
+    from model.data.synthetic.cameras import RIG
+
+    src, _ = synthetic_root
+    data = DataConfig(dataroot=str(src.parent), synthetic_scenes=2, synthetic_seed=0, synthetic_image_width=64,
+                      synthetic_image_height=36, image_width=32, image_height=24, image_resize="scale_pad")
+    cache = prepare_cache(data, tmp_path, progress=False)
+    assert cache.image_content_height == 18  # 64x36 scaled by 0.5, padded to 24 rows
+    for c, cam in enumerate(CAMERAS):
+        rig = RIG[cam]
+        np.testing.assert_allclose(cache.camera_to_ego[7, c, :3, 3], rig.translation_m, atol=1e-5)
+        np.testing.assert_allclose(cache.camera_to_ego[7, c, :3, :3], rig.rotation(), atol=1e-5)
+        np.testing.assert_allclose(cache.intrinsics[7, c], np.asarray(rig.intrinsic(64, 36)) * [[0.5], [0.5], [1]],
+                                   rtol=1e-5)

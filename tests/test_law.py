@@ -231,7 +231,17 @@ def test_paper_preset_has_law_sizes():
     enc = law.vision_encoder
     assert (enc.token_rows, enc.token_cols) == (12, 20)  # LAW's 12x20 map per camera
     assert enc.num_latents == 36 and enc.projection.out_features == 256
-    assert enc.backbone.out_channels == 2048
+    assert enc.backbone.out_channels == 768  # Swin-T's stage 4
+
+
+def test_resnet50_stays_an_option_for_the_paper_preset():
+    from model.config import ModelConfig
+    from model.presets import resolve_architecture
+
+    arch = resolve_architecture(ModelConfig(preset="paper", backbone="resnet50"))
+    law = LAW(arch, 384, 640)
+    enc = law.vision_encoder
+    assert (enc.token_rows, enc.token_cols) == (12, 20) and enc.backbone.out_channels == 2048
     n_backbone = sum(p.numel() for p in enc.backbone.parameters())
     assert 23_000_000 < n_backbone < 24_000_000  # ResNet-50 without its classifier: 23.5 M
 
@@ -243,10 +253,12 @@ def test_paper_preset_forward_backward_on_cpu_at_batch_1():
     g = torch.Generator().manual_seed(0)
     images = torch.randint(0, 256, (1, 6, 384, 640, 3), dtype=torch.uint8, generator=g)
     targets = _targets(1, text_dim=384)
-    terms = training_objective(model, images, images, targets, LossWeights(scene_graph=0.1, temporal=0.1))
+    calibration = _calibration(1, 384, 640)
+    terms = training_objective(model, images, images, targets, LossWeights(scene_graph=0.1, temporal=0.1),
+                               calibration, calibration)
     terms.total.backward()
     assert math.isfinite(terms.total.item())
-    assert model.law.vision_encoder.backbone.stem[0].weight.grad.abs().sum() > 0
+    assert model.law.vision_encoder.backbone.patch_embed.proj.weight.grad.abs().sum() > 0
     assert model.alignment_head.mlp[0].weight.grad.abs().sum() > 0
 
 
@@ -261,3 +273,48 @@ def test_compact_stem_folds_the_normalisation_exactly():
     with torch.no_grad():
         expected = backbone.layers(normalised)
         torch.testing.assert_close(backbone(pixels), expected, rtol=1e-4, atol=1e-4)
+
+
+def _calibration(batch: int, h: int = H, w: int = W, seed: int = 0):
+    from model.petr_position import CameraCalibration
+
+    g = torch.Generator().manual_seed(seed)
+    k = torch.tensor([[w * 0.8, 0.0, w / 2], [0.0, w * 0.8, h / 2], [0.0, 0.0, 1.0]])
+    to_ego = torch.eye(4).repeat(batch, 6, 1, 1)
+    to_ego[..., :3, :3] = torch.tensor([[0.0, 0, 1], [-1, 0, 0], [0, -1, 0]])
+    to_ego[..., :3, 3] = torch.randn(batch, 6, 3, generator=g)
+    return CameraCalibration(k.repeat(batch, 6, 1, 1), to_ego)
+
+
+def test_petr3d_position_embedding_reads_the_calibration():
+    from dataclasses import replace
+
+    torch.manual_seed(0)
+    law = LAW(replace(architecture("tiny"), position_embedding="petr3d"), H, W).eval()
+    images = _images(2)
+    with torch.no_grad():
+        a = law.vision_encoder(images, _calibration(2, seed=0))
+        b = law.vision_encoder(images, _calibration(2, seed=1))
+    assert a.shape == (2, 6, 16) and not torch.allclose(a, b)
+    with pytest.raises(InputError, match="needs each camera's calibration"):
+        law.vision_encoder(images)
+    assert architecture("paper").position_embedding == "petr3d" and architecture("small").position_embedding == "learned"
+
+
+def test_bottom_padding_is_zero_after_normalisation():
+    torch.manual_seed(0)
+    law = LAW(architecture("tiny"), H, W, content_height=H - 8).eval()
+    images = _images(2)
+    other = images.clone()
+    other[:, :, H - 8 :] = torch.randint(0, 256, other[:, :, H - 8 :].shape, dtype=torch.uint8)
+    with torch.no_grad():
+        assert torch.equal(law.vision_encoder(images), law.vision_encoder(other))
+        # What the padded rows hold is 0 in normalised units, not black or any other colour.
+        mean = torch.tensor([123.675, 116.28, 103.53]).round().to(torch.uint8)
+        grey = images.clone()
+        grey[:, :, H - 8 :] = mean
+        full = LAW(architecture("tiny"), H, W).eval()
+        full.load_state_dict(law.state_dict())
+        assert torch.allclose(full.vision_encoder(grey), law.vision_encoder(images), atol=2e-2)
+    exported = inference_state(law)
+    assert exported["content_height"] == H - 8

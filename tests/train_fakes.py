@@ -57,6 +57,12 @@ class FakeCache:
         self.agent_boxes[..., 3] = 1.9
         self.agent_mask = rng.random((n, agents, 6)) < 0.8
         self._split = np.array(split)
+        # A forward camera rig (the fake world has no geometry; petr3d runs need a calibration).
+        self.intrinsics = np.tile(np.array([[width * 0.8, 0, width / 2], [0, width * 0.8, height / 2], [0, 0, 1]],
+                                           np.float32), (n, 6, 1, 1))
+        self.camera_to_ego = np.tile(np.eye(4, dtype=np.float32), (n, 6, 1, 1))
+        self.camera_to_ego[..., :3, :3] = np.array([[0, 0, 1], [-1, 0, 0], [0, -1, 0]], np.float32)
+        self.image_content_height = height
         self._boxes = [self._make_boxes(rng, i) for i in range(n)]
 
     @staticmethod

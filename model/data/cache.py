@@ -11,10 +11,14 @@ renamed into place when complete, and is read-only afterwards. Layout:
     ego_future_valid.npy bool [N]                command.npy          int64 [N]
     target_index.npy    int64 [N]: absolute index of the world-model target frame (own if none)
     agent_boxes.npy     float32 [N, A, 6, 5]     agent_mask.npy       bool [N, A, 6]
+    intrinsics.npy      float32 [N, 6, 3, 3]: each camera's intrinsics at model resolution
+    camera_to_ego.npy   float32 [N, 6, 4, 4]: camera -> ego (the frame's own ego frame)
     frames.json         per-frame metadata (columns: sample_token, scene_name, split, ...)
     boxes.jsonl         one line per frame: {"boxes": [...], "agent_rows": [...]}
     boxes_offsets.npy   int64 [N + 1]: byte offsets of those lines
-    manifest.json       written last: sizes, shapes, checksums; its absence means "partial"
+    manifest.json       written last: sizes, shapes, checksums, `image_content_height` (rows
+                    above the bottom padding; image_height when nothing is padded); its
+                    absence means "partial"
 
 Agent arrays are compacted: a frame's rows are only its boxes that count for the collision
 metric (mask True at some step), in box order, padded to A = max over frames (at least 1)
@@ -52,12 +56,13 @@ from model.data.synthetic.config import FORMAT_VERSION as SYNTHETIC_FORMAT_VERSI
 from model.errors import DataError, InputError
 from model.progress import ProgressFn, report
 
-CACHE_FORMAT_VERSION = 1
+# 2: camera calibration (intrinsics, camera_to_ego), data.image_resize, image_content_height.
+CACHE_FORMAT_VERSION = 2
 VERIFY_AUTO_MAX_BYTES = 256 * 2**20
 SYNTHETIC_VERSION = "v1.0-synthetic"  # interfaces: model.data.synthetic.SYNTHETIC_VERSION
 MANIFEST = "manifest.json"
 _SMALL_ARRAYS = ("ego_future", "ego_future_mask", "ego_future_valid", "command", "target_index",
-                 "agent_boxes", "agent_mask", "boxes_offsets")
+                 "agent_boxes", "agent_mask", "boxes_offsets", "intrinsics", "camera_to_ego")
 _CHUNK_BYTES = 16 * 2**20
 
 
@@ -139,7 +144,7 @@ def cache_key_fields(data: DataConfig, dataroot: Path, version: str) -> dict[str
     """The fields that decide a cache's content (where a synthetic world lives does not)."""
     fields: dict[str, Any] = {"format_version": CACHE_FORMAT_VERSION, "source": data.source,
                               "image_width": data.image_width, "image_height": data.image_height,
-                              "target_horizon": data.target_horizon}
+                              "image_resize": data.image_resize, "target_horizon": data.target_horizon}
     if data.source == "synthetic":
         fields.update(synthetic_format_version=SYNTHETIC_FORMAT_VERSION,
                       synthetic_scenes=data.synthetic_scenes, synthetic_seed=data.synthetic_seed,
@@ -196,6 +201,9 @@ class PreparedCache:
         self.target_index: np.ndarray = arrays["target_index"]
         self.agent_boxes: np.ndarray = arrays["agent_boxes"]
         self.agent_mask: np.ndarray = arrays["agent_mask"]
+        self.intrinsics: np.ndarray = arrays["intrinsics"]
+        self.camera_to_ego: np.ndarray = arrays["camera_to_ego"]
+        self.image_content_height: int = int(manifest["image_content_height"])
         self._box_offsets = np.asarray(arrays["boxes_offsets"])
         self._meta: dict[str, list] = json.loads((self.root / "frames.json").read_text())
         self._split = np.asarray(self._meta["split"])
@@ -362,18 +370,27 @@ def _build(tmp: Path, data: DataConfig, dataroot: Path, version: str, key: str, 
     images = np.lib.format.open_memmap(tmp / "images.npy", mode="w+", dtype=np.uint8, shape=shape)
     data_offset = images.offset
     digest = hashlib.blake2b(digest_size=16)
-    tasks = [([f.image_paths[c] for c in CAMERAS], data.image_width, data.image_height) for f in frames]
+    tasks = [([f.image_paths[c] for c in CAMERAS], data.image_width, data.image_height, data.image_resize)
+             for f in frames]
+    source_sizes = np.zeros((n, len(CAMERAS), 2), dtype=np.int64)
+    content_heights = set()
     report(on_progress, "cache", 0, n)
-    for i, frame_images in enumerate(_resized_images(tasks, workers, progress)):
+    for i, (frame_images, sizes, content_height) in enumerate(_resized_images(tasks, workers, progress)):
         images[i] = frame_images
+        source_sizes[i] = sizes
+        content_heights.add(content_height)
         digest.update(frame_images.tobytes())  # in index order: the array's bytes in C order
         report(on_progress, "cache", i + 1, n)
     images.flush()
+    if len(content_heights) > 1:
+        raise DataError(f"{dataroot}: camera images of different aspect ratios scale to different heights "
+                        f"({sorted(content_heights)} rows); data.image_resize 'stretch' takes them all")
     del images
     files["images.npy"] = {"size": (tmp / "images.npy").stat().st_size, "shape": list(shape), "dtype": "uint8",
                            "data_offset": int(data_offset), "blake2b": digest.hexdigest()}
 
     arrays, box_lines = _target_arrays(frames)
+    arrays.update(_calibration_arrays(frames, source_sizes, data))
     offsets = np.zeros(n + 1, dtype=np.int64)
     with open(tmp / "boxes.jsonl", "wb") as f:
         for i, line in enumerate(box_lines):
@@ -410,6 +427,7 @@ def _build(tmp: Path, data: DataConfig, dataroot: Path, version: str, key: str, 
         "built_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         "built_by": {"host": socket.gethostname(), "pid": os.getpid()},
         "files": files,
+        "image_content_height": int(content_heights.pop()) if content_heights else data.image_height,
     }
     # Last, so that a folder without a manifest is recognisably partial.
     (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2, sort_keys=True))
@@ -440,8 +458,33 @@ def _target_arrays(frames: list[Frame]) -> tuple[dict[str, np.ndarray], list[byt
     return arrays, lines
 
 
-def _resized_images(tasks: list[tuple[list[str], int, int]], workers: int, progress: bool) -> Iterator[np.ndarray]:
-    """Each frame's 6 camera images at model resolution, in task order."""
+def _calibration_arrays(frames: list[Frame], source_sizes: np.ndarray, data: DataConfig) -> dict[str, np.ndarray]:
+    """intrinsics at model resolution and camera_to_ego, [N, 6, ...] each.
+
+    The intrinsics scale with the image, row 0 by the horizontal and row 1 by the vertical
+    factor, as LAW scales its projection matrices (the bottom padding moves no pixel).
+    """
+    n = len(frames)
+    intrinsics = np.zeros((n, len(CAMERAS), 3, 3), dtype=np.float32)
+    camera_to_ego = np.zeros((n, len(CAMERAS), 4, 4), dtype=np.float32)
+    for i, f in enumerate(frames):
+        if f.camera_intrinsics is None or f.camera_to_ego is None:
+            raise DataError(f"sample {f.sample_token}: the data source gives no camera calibration")
+        width, height = source_sizes[i, :, 0].astype(np.float64), source_sizes[i, :, 1].astype(np.float64)
+        sx = data.image_width / width
+        sy = sx if data.image_resize == "scale_pad" else data.image_height / height
+        k = f.camera_intrinsics.astype(np.float64).copy()
+        k[:, 0] *= sx[:, None]
+        k[:, 1] *= sy[:, None]
+        intrinsics[i] = k
+        camera_to_ego[i] = f.camera_to_ego
+    return {"intrinsics": intrinsics, "camera_to_ego": camera_to_ego}
+
+
+def _resized_images(tasks: list[tuple[list[str], int, int, str]], workers: int,
+                    progress: bool) -> Iterator[tuple[np.ndarray, np.ndarray, int]]:
+    """Each frame's 6 camera images at model resolution, their source sizes [6, 2] and the
+    rows above any bottom padding, in task order."""
     workers = max(1, min(workers, len(tasks)))
     bar = _progress_bar(progress)
     with bar if bar is not None else nullcontext():
@@ -465,20 +508,38 @@ def _resized_images(tasks: list[tuple[list[str], int, int]], workers: int, progr
             pool.shutdown(wait=True, cancel_futures=True)
 
 
-def _load_frame_images(task: tuple[list[str], int, int]) -> np.ndarray:
-    paths, width, height = task
-    return np.stack([_load_image(p, width, height) for p in paths])
+def _load_frame_images(task: tuple[list[str], int, int, str]) -> tuple[np.ndarray, np.ndarray, int]:
+    paths, width, height, resize = task
+    loaded = [_load_image(p, width, height, resize) for p in paths]
+    heights = {content for _, _, content in loaded}
+    if len(heights) > 1:
+        raise DataError(f"the cameras of {paths[0]}'s frame scale to different heights ({sorted(heights)} rows)")
+    return np.stack([a for a, _, _ in loaded]), np.array([s for _, s, _ in loaded], dtype=np.int64), heights.pop()
 
 
-def _load_image(path: str, width: int, height: int) -> np.ndarray:
+def _load_image(path: str, width: int, height: int, resize: str = "stretch") -> tuple[np.ndarray, tuple[int, int], int]:
+    """The image at width x height, its own (width, height), and the rows above the padding."""
     try:
         with Image.open(path) as im:
+            source = im.size
+            content_height = height
+            if resize == "scale_pad":
+                content_height = round(source[1] * width / source[0])
+                if content_height > height:
+                    raise DataError(f"{path}: a {source[0]}x{source[1]} image scaled to width {width} is "
+                                    f"{content_height} rows tall, more than data.image_height {height}")
             # JPEG draft mode decodes at 1/2, 1/4 or 1/8 scale (still >= 2x the target), which
-            # makes full-size nuScenes frames several times cheaper to shrink.
-            im.draft("RGB", (2 * width, 2 * height))
+            # makes full-size nuScenes frames several times cheaper to shrink. The size it
+            # reports afterwards is the reduced one, so the source size is taken before.
+            im.draft("RGB", (2 * width, 2 * content_height))
             rgb = im.convert("RGB")
             # PIL's bilinear filter widens with the scale factor, so shrinking averages (no aliasing).
-            return np.asarray(rgb.resize((width, height), Image.Resampling.BILINEAR), dtype=np.uint8)
+            scaled = np.asarray(rgb.resize((width, content_height), Image.Resampling.BILINEAR), dtype=np.uint8)
+            if content_height == height:
+                return scaled, source, content_height
+            out = np.zeros((height, width, 3), dtype=np.uint8)
+            out[:content_height] = scaled
+            return out, source, content_height
     except FileNotFoundError:
         raise DataError(f"image file missing: {path}") from None
     except (UnidentifiedImageError, OSError) as exc:

@@ -251,6 +251,7 @@ class _SceneReader:
             agent_future=agent_future,
             agent_future_mask=agent_mask,
             target_offset=target_horizon if i + target_horizon < len(self.samples) else 0,
+            **self._calibration(i),
         )
 
     # -- scene structure ---------------------------------------------------------------
@@ -291,6 +292,32 @@ class _SceneReader:
                 raise DataError(f"image file missing: {path} (sample {sample['token']}, {cam})")
             paths[cam] = path
         return paths
+
+    def _calibration(self, i: int) -> dict[str, np.ndarray]:
+        """Each camera's intrinsics and camera -> ego transform into keyframe i's ego frame.
+
+        The camera's own ego pose (its exposure is up to tens of ms off the keyframe's) takes
+        the camera to the world, and keyframe i's pose back to its ego frame, as the devkit's
+        sensor -> lidar transform does.
+        """
+        from nuscenes.utils.geometry_utils import transform_matrix
+
+        sample = self.samples[i]
+        intrinsics = np.zeros((len(CAMERAS), 3, 3), dtype=np.float64)
+        to_ego = np.zeros((len(CAMERAS), 4, 4), dtype=np.float64)
+        for c, cam in enumerate(CAMERAS):
+            sd = self.nusc.get("sample_data", sample["data"][cam])
+            calib = self.nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
+            pose = self.nusc.get("ego_pose", sd["ego_pose_token"])
+            k = np.asarray(calib.get("camera_intrinsic") or [], dtype=np.float64)
+            if k.shape != (3, 3):
+                raise DataError(f"sample {sample['token']}: {cam}'s calibrated_sensor {calib['token']} "
+                                "has no 3x3 camera_intrinsic")
+            intrinsics[c] = k
+            sensor_to_cam_ego = transform_matrix(calib["translation"], Quaternion(calib["rotation"]))
+            cam_ego_to_global = transform_matrix(pose["translation"], Quaternion(pose["rotation"]))
+            to_ego[c] = self.to_ego[i] @ cam_ego_to_global @ sensor_to_cam_ego
+        return {"camera_intrinsics": intrinsics.astype(np.float32), "camera_to_ego": to_ego.astype(np.float32)}
 
     # -- targets ---------------------------------------------------------------------
 

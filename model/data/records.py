@@ -119,6 +119,10 @@ class Frame:
     agent_future_mask: np.ndarray  # bool [A, 6]: exists at t and of a COLLISION_CLASSES class
     target_offset: int  # keyframes to the world-model target frame; 0 when it lies outside the scene
     extra: dict = field(default_factory=dict)
+    # Per camera in CAMERAS order: the pinhole intrinsics at the image files' own resolution
+    # [6, 3, 3] and the camera -> ego transform into this keyframe's ego frame [6, 4, 4].
+    camera_intrinsics: np.ndarray | None = None
+    camera_to_ego: np.ndarray | None = None
 
     def boxes_as_dicts(self) -> list[dict]:
         return [asdict(b) for b in self.boxes]

@@ -1,0 +1,49 @@
+"""Training recipes: named sets of `train.*` values, resolved into the configuration.
+
+`train: {recipe: law}` stands for LAW's optimisation (reference/law.md; LAW's
+projects/configs/law/default.py): AdamW at lr 5e-5 with weight decay 0.01 and the backbone
+at 0.1 x lr, gradient clipping at a global norm of 35, a cosine schedule to 1e-3 x lr after
+a 500-iteration linear warm-up from 1/3 x lr, 12 epochs over every train frame, a global
+batch of 8 (LAW: 1 per GPU on 8 GPUs), fp32 (`train.amp: true` turns bf16 autocast on for
+CUDA). Keys given explicitly beside the recipe win over it.
+
+The recipe's name is resolved away: RunConfig holds (and a run id hashes) the values, so a
+change of a recipe's values gives new run ids and the same values written out are the same run.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from model.errors import InputError
+
+RECIPES: dict[str, dict[str, Any]] = {
+    "law": {
+        "epochs": 12,
+        "batch_size": 8,
+        "lr": 5e-5,
+        "backbone_lr_mult": 0.1,
+        "weight_decay": 0.01,
+        "warmup_iters": 500,
+        "warmup_ratio": 1.0 / 3.0,
+        "min_lr_ratio": 1e-3,
+        "grad_clip": 35.0,
+        "trajectory_weight": 1.0,
+        "world_model_weight": 0.2,
+        "amp": False,
+        "train_frames_per_epoch": None,
+    },
+}
+
+
+def resolve_recipe(train: Any) -> Any:
+    """A `train` section with its `recipe` (if any) replaced by the recipe's values under the explicit keys."""
+    if not isinstance(train, dict) or "recipe" not in train:
+        return train
+    explicit = dict(train)
+    name = explicit.pop("recipe")
+    if name is None:
+        return explicit
+    if name not in RECIPES:
+        raise InputError(f"train.recipe: unknown recipe {name!r} (known: {', '.join(sorted(RECIPES))})")
+    return {**RECIPES[name], **explicit}
