@@ -306,6 +306,8 @@ SeedsField = Annotated[
 class _Executor(_Schema):
     jobs: Annotated[int, Field(ge=1, le=4096)] | None = None
     runs_per_gpu: Annotated[int, Field(ge=1, le=64)] = DEFAULT_RUNS_PER_GPU
+    # GPUs (torch.distributed ranks) one run trains on; train.batch_size stays the global batch.
+    gpus_per_run: Annotated[int, Field(ge=1, le=64)] = 1
     stale_after_s: Annotated[float, Field(gt=0, allow_inf_nan=False)] = DEFAULT_STALE_AFTER_S
     max_attempts: Annotated[int, Field(ge=1, le=100)] = DEFAULT_MAX_ATTEMPTS
 
@@ -501,6 +503,7 @@ class ExecutorSettings:
     runs_per_gpu: int
     stale_after_s: float
     max_attempts: int
+    gpus_per_run: int = 1  # ranks per run (a slot of that many GPUs; SLURM/Ray: the task's request)
 
 
 @dataclass(frozen=True)

@@ -532,3 +532,14 @@ def test_batches_group_texts_of_equal_token_count_longest_first():
     # Token counts cut at 6: 4, 3, 6, 6, 4, 5; by characters the order would differ.
     assert batches == [["x y z w v u t", "p q r s"], ["m n o", "a b"], ["averyveryverylongword k", "longwordsonly"]]
     np.testing.assert_allclose(out, np.stack([expected_vector(t) for t in texts]), atol=1e-6)
+
+
+def test_qwen3_batches_texts_sorted_by_token_count(qwen3_dirs, monkeypatch):
+    enc = _qwen3(qwen3_dirs["auto"], batch_size=2)
+    # Characters and tokens disagree: the long word is one token, the short words are many.
+    texts = ["pedestrian", "a a a a a a", "ego car", "a a a a"]
+    batches = []
+    real = enc._encode_batch
+    monkeypatch.setattr(enc, "_encode_batch", lambda batch: batches.append(list(batch)) or real(batch))
+    enc.encode(texts)
+    assert batches == [["a a a a a a", "a a a a"], ["ego car", "pedestrian"]]

@@ -239,7 +239,8 @@ class SwinTransformer(nn.Module):
         self.patch_embed = PatchEmbed(patch_size, embed_dim)
         self.pos_drop = nn.Dropout(drop)
         # Stochastic depth rises linearly from 0 to drop_path over all blocks.
-        rates = torch.linspace(0, drop_path, sum(depths)).tolist()
+        blocks = sum(depths)
+        rates = [drop_path * i / max(blocks - 1, 1) for i in range(blocks)]
         stages, first = [], 0
         for i, (depth, h) in enumerate(zip(depths, heads)):
             stages.append(SwinStage(embed_dim * 2**i, depth, h, window, mlp_ratio, drop, attn_drop,

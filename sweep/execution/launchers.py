@@ -217,6 +217,7 @@ def default_worker_args(settings: SweepSettings) -> WorkerArgs:
             "--heartbeat-s", str(settings.heartbeat_s),
             "--attempt", str(attempt),
             "--claimed",
+            *(["--ranks", str(slot.ranks)] if slot.ranks > 1 else []),
             *run.worker_args,
         ]
     return args

@@ -135,6 +135,7 @@ class SweepSettings:
     db_url: str
     jobs: int | None = None
     runs_per_gpu: int = DEFAULT_RUNS_PER_GPU
+    gpus_per_run: int = 1  # torch.distributed ranks per run: a slot of that many GPUs
     heartbeat_s: float = DEFAULT_HEARTBEAT_S
     stale_after_s: float = DEFAULT_STALE_AFTER_S
     max_attempts: int = DEFAULT_MAX_ATTEMPTS
@@ -377,7 +378,7 @@ class SweepScheduler:
         elsewhere = self._with_status(rows, [RunStatus.RUNNING])
         gpus = self.gpus if self.gpus is not None else (detect_gpus(self._base_env) if queue or elsewhere else [])
         outcome.slots = plan_slots(max(len(queue) + len(elsewhere), self.planned_slots or 0), gpus=gpus,
-                                   runs_per_gpu=s.runs_per_gpu, jobs=s.jobs)
+                                   runs_per_gpu=s.runs_per_gpu, jobs=s.jobs, gpus_per_run=s.gpus_per_run)
         for note in outcome.notes:
             self.reporter.note(note)
         if not queue and not elsewhere:

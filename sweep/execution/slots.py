@@ -25,12 +25,13 @@ class Slot:
 
     index: int
     device: str  # "cuda:<physical id>" or "cpu"
-    threads: int  # intra-op threads the worker may use
+    threads: int  # intra-op threads the worker may use (each of its ranks)
     env: dict[str, str] = field(default_factory=dict)  # merged over the parent's environment
+    ranks: int = 1  # torch.distributed ranks of the run: one per GPU of the slot
 
     @property
     def label(self) -> str:
-        return f"{self.device}" if self.device != "cpu" else f"cpu x{self.threads}"
+        return f"{self.device}" if self.device != "cpu" else f"cpu x{self.threads * self.ranks}"
 
 
 def available_cpus() -> int:
@@ -128,32 +129,41 @@ def plan_slots(
     runs_per_gpu: int = DEFAULT_RUNS_PER_GPU,
     jobs: int | None = None,
     cpu_count: int | None = None,
+    gpus_per_run: int = 1,
 ) -> list[Slot]:
     """Slots for `n_runs` runs: one per GPU x runs_per_gpu, or one per CPU core, capped by n_runs.
 
     `jobs` overrides the number of slots (spread round-robin over the GPUs when there are any).
-    CPU threads are split evenly between the slots (at least one each).
+    CPU threads are split evenly between the slots (at least one each). With gpus_per_run N > 1
+    a slot is N GPUs (CUDA_VISIBLE_DEVICES=0,1,2,3; the GPUs in groups of N, a remainder left
+    idle) and its run N ranks; without GPUs the N ranks share the slot's cores (gloo).
     """
+    if gpus_per_run < 1:
+        raise InputError(f"executor.gpus_per_run must be at least 1, got {gpus_per_run}")
+    if gpus and len(gpus) < gpus_per_run:
+        raise InputError(f"executor.gpus_per_run is {gpus_per_run}, but only {len(gpus)} GPU(s) are visible "
+                         f"({','.join(gpus)})")
+    groups = [",".join(gpus[i : i + gpus_per_run]) for i in range(0, len(gpus) - gpus_per_run + 1, gpus_per_run)]
     if jobs is not None and jobs < 1:
         raise InputError(f"--jobs must be at least 1, got {jobs}")
     if runs_per_gpu < 1:
         raise InputError(f"executor.runs_per_gpu must be at least 1, got {runs_per_gpu}")
     cpus = cpu_count or available_cpus()
     if gpus:
-        n = jobs if jobs is not None else len(gpus) * runs_per_gpu
+        n = jobs if jobs is not None else len(groups) * runs_per_gpu
     else:
-        n = jobs if jobs is not None else cpus
+        n = jobs if jobs is not None else max(1, cpus // gpus_per_run)
     n = max(1, min(n, max(1, n_runs)))
-    threads = max(1, cpus // n)
+    threads = max(1, cpus // (n * gpus_per_run))
     slots = []
     for i in range(n):
         env = thread_env(threads)
         if gpus:
-            gpu = gpus[i % len(gpus)]
-            env["CUDA_VISIBLE_DEVICES"] = gpu
-            slots.append(Slot(index=i, device=f"cuda:{gpu}", threads=threads, env=env))
+            group = groups[i % len(groups)]
+            env["CUDA_VISIBLE_DEVICES"] = group
+            slots.append(Slot(index=i, device=f"cuda:{group}", threads=threads, env=env, ranks=gpus_per_run))
         else:
             # Hide any GPU the detection missed: a CPU slot must not grab one.
             env["CUDA_VISIBLE_DEVICES"] = ""
-            slots.append(Slot(index=i, device="cpu", threads=threads, env=env))
+            slots.append(Slot(index=i, device="cpu", threads=threads, env=env, ranks=gpus_per_run))
     return slots

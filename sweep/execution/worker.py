@@ -299,7 +299,7 @@ def _train(args: argparse.Namespace, db: Any, run_dir: Path, results_dir: Path, 
     t0 = time.monotonic()
     try:
         result = train(cfg, run_dir, results_dir=results_dir, on_evaluation=on_evaluation,
-                       on_progress=on_progress, progress=False)
+                       on_progress=on_progress, progress=False, world_size=args.ranks)
     except StopTraining as stop:
         return Ending("pruned", EXIT_OK, error=f"stopped at epoch {epoch['now']}: {stop}",
                       train_seconds=time.monotonic() - t0, message=f"pruned at epoch {epoch['now']}: {stop}")
@@ -397,6 +397,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--claimed", action="store_true", help="the caller already claimed the run")
     r.add_argument("--device", default=None, help="device label recorded with the claim")
     r.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0: torch's default)")
+    r.add_argument("--ranks", type=int, default=1,
+                   help="torch.distributed ranks of the run (one per visible GPU; gloo on CPU); this process is rank 0")
     r.add_argument("--heartbeat-s", type=float, default=DEFAULT_HEARTBEAT_S)
     r.add_argument("--attempt", type=int, default=1)
     r.add_argument("--study", default=None, help="Optuna study (in the same database) of the run's trial")

@@ -182,7 +182,8 @@ class Search:
     def slots_available(self) -> int:
         if self.gpus is None:
             self.gpus = detect_gpus()
-        return len(plan_slots(1 << 20, gpus=self.gpus, runs_per_gpu=self.settings.runs_per_gpu, jobs=self.settings.jobs))
+        return len(plan_slots(1 << 20, gpus=self.gpus, runs_per_gpu=self.settings.runs_per_gpu, jobs=self.settings.jobs,
+                              gpus_per_run=self.settings.gpus_per_run))
 
     def parallel(self) -> int:
         """Trials at a time: n_parallel, bounded by the executor's slots (a trial has a run per seed)."""

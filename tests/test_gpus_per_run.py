@@ -1,0 +1,52 @@
+"""executor.gpus_per_run: a slot of N GPUs, a worker of N ranks, the grid key and the CLI flag."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from model.errors import InputError
+from sweep.execution.launchers import default_worker_args
+from sweep.execution.scheduler import PlannedRun, SweepSettings
+from sweep.execution.slots import plan_slots
+from sweep.execution.worker import build_parser
+from sweep.grid import load_grid_text
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_a_slot_gets_n_gpus_and_n_ranks():
+    slots = plan_slots(10, gpus=[str(i) for i in range(8)], gpus_per_run=4, cpu_count=16)
+    assert [s.env["CUDA_VISIBLE_DEVICES"] for s in slots] == ["0,1,2,3", "4,5,6,7"]
+    assert [s.device for s in slots] == ["cuda:0,1,2,3", "cuda:4,5,6,7"]
+    assert all(s.ranks == 4 and s.threads == 2 for s in slots)
+    # 6 GPUs in pairs of 4: one slot, two GPUs idle; one GPU per run stays as it was.
+    assert [s.env["CUDA_VISIBLE_DEVICES"] for s in plan_slots(10, gpus=list("012345"), gpus_per_run=4)] == ["0,1,2,3"]
+    assert [s.ranks for s in plan_slots(10, gpus=["0", "1"], cpu_count=16)] == [1, 1]
+    with pytest.raises(InputError, match="gpus_per_run is 4, but only 2 GPU"):
+        plan_slots(3, gpus=["0", "1"], gpus_per_run=4)
+
+
+def test_cpu_slots_share_their_cores_between_the_ranks():
+    slots = plan_slots(10, gpus=[], gpus_per_run=2, cpu_count=8)
+    assert len(slots) == 4 and all(s.ranks == 2 and s.threads == 1 and s.env["CUDA_VISIBLE_DEVICES"] == ""
+                                   for s in slots)
+
+
+def test_the_worker_is_told_its_ranks():
+    settings = SweepSettings(results_dir=Path("/tmp/r"), db_url="sqlite://", gpus_per_run=4)
+    [slot] = plan_slots(1, gpus=list("0123"), gpus_per_run=4)
+    argv = default_worker_args(settings)(PlannedRun(id="abc", config={}, seed=0), slot, 1)
+    assert argv[argv.index("--ranks") + 1] == "4"
+    assert build_parser().parse_args(argv).ranks == 4
+    [single] = plan_slots(1, gpus=["0"])
+    assert "--ranks" not in default_worker_args(settings)(PlannedRun(id="abc", config={}, seed=0), single, 1)
+
+
+def test_grid_reads_gpus_per_run():
+    base = (ROOT / "examples" / "smoke.yaml").read_text()
+    assert load_grid_text(base).executor.gpus_per_run == 1
+    assert load_grid_text(base.replace("executor:", "executor:\n  gpus_per_run: 4", 1)).executor.gpus_per_run == 4
+    with pytest.raises(InputError, match="gpus_per_run"):
+        load_grid_text(base.replace("executor:", "executor:\n  gpus_per_run: 0", 1))
