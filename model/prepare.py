@@ -92,6 +92,27 @@ def _targets_needed(cfg: RunConfig, targets: Iterable[str] | None) -> list[str]:
     return [t for t in TARGET_TYPES if t in needed]
 
 
+def check_local_inputs(cfg: RunConfig, *, text_encoder: bool = True) -> None:
+    """InputError naming every local file or folder the configuration reads and that is missing.
+
+    Checked before any work, so that a real run without its data says at once all it lacks
+    (the dataset root, the backbone's weights, the text encoder's folder) instead of failing
+    on the first of them after minutes of preparation.
+    """
+    missing = []
+    if cfg.data.source == "nuscenes" and cfg.data.dataroot and cfg.data.version:
+        tables = Path(cfg.data.dataroot).expanduser() / cfg.data.version
+        if not tables.is_dir():
+            missing.append(f"data.dataroot / data.version: no nuScenes tables at {tables}")
+    if cfg.model.backbone_weights and not Path(cfg.model.backbone_weights).expanduser().is_file():
+        missing.append(f"model.backbone_weights: no file at {Path(cfg.model.backbone_weights).expanduser()}")
+    if text_encoder and cfg.text.encoder == "qwen3" and cfg.text.model_path \
+            and not Path(cfg.text.model_path).expanduser().is_dir():
+        missing.append(f"text.model_path: no Qwen3-Embedding folder at {Path(cfg.text.model_path).expanduser()}")
+    if missing:
+        raise InputError("missing local inputs: " + "; ".join(missing))
+
+
 def prepare(
     cfg: RunConfig,
     results_dir: Path,
@@ -106,6 +127,7 @@ def prepare(
 
     cfg.validate()
     needed = _targets_needed(cfg, targets)
+    check_local_inputs(cfg, text_encoder=bool(needed))
     results_dir = Path(results_dir)
     cache = prepare_cache(cfg.data, results_dir, progress=progress, on_progress=on_progress)
     texts_path = _ensure_texts(cache, cfg.scene_graph, progress=progress, on_progress=on_progress)
