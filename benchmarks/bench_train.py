@@ -56,6 +56,11 @@ class _MemmapCache:
         self.ego_future_mask = np.ones((n, 6), bool)
         self.command = rng.integers(0, 3, n)
         self.target_index = np.minimum(np.arange(n) + 3, n - 1)
+        # A forward camera on every view (the paper preset's petr3d embedding reads a calibration).
+        k = np.array([[0.8 * width, 0, width / 2], [0, 0.8 * width, height / 2], [0, 0, 1]], np.float32)
+        self.intrinsics = np.tile(k, (n, 6, 1, 1))
+        self.camera_to_ego = np.tile(np.eye(4, dtype=np.float32), (n, 6, 1, 1))
+        self.camera_to_ego[..., :3, :3] = np.array([[0, 0, 1], [-1, 0, 0], [0, -1, 0]], np.float32)
 
 
 def run_one(preset: str, steps: int, rounds: int, batch_size: int, threads: int, cache_dir: Path | None) -> dict:
@@ -97,7 +102,8 @@ def run_one(preset: str, steps: int, rounds: int, batch_size: int, threads: int,
             t1 = time.perf_counter()
             counter = FlopCounterMode(display=False) if count_flops else None
             with counter if counter is not None else nullcontext():
-                terms = training_objective(model, batch.images, batch.target_images, batch.targets, weights)
+                terms = training_objective(model, batch.images, batch.target_images, batch.targets, weights,
+                                           batch.calibration, batch.target_calibration)
                 t2 = time.perf_counter()
                 optimiser.zero_grad(set_to_none=True)
                 terms.total.backward()
