@@ -25,7 +25,9 @@ TargetType = Literal["none", "scene_graph", "caption"]
 # older code is never reused as the same experiment.
 # 2: the six view decoders as one grouped computation (own initialisation), SDPA attention,
 #    the ImageNet normalisation folded into the compact stem.
-TRAINING_CODE_VERSION = 2
+# 3: the paper preset is Swin-T with the PETR-style 3D position embedding (was ResNet-50 with
+#    a learned one); a run may span several ranks.
+TRAINING_CODE_VERSION = 3
 
 
 @dataclass
