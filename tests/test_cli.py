@@ -199,7 +199,7 @@ def test_bare_status_and_report_take_the_only_sweep(existing_db: Path, tmp_path:
     assert st["sweep"] == "smoke" and st["runs_total"] == 8
     res = _invoke(["report", "--db", url, "--latex", "--no-figures", "--quiet", "--out", str(tmp_path / "rep")])
     assert res.exit_code == 0, res.output
-    assert sorted(p.name for p in (tmp_path / "rep" / "smoke").iterdir()) == ["smoke.tex", "tables.tex"]
+    assert sorted(p.name for p in (tmp_path / "rep" / "smoke").iterdir()) == ["grounding.tex", "smoke.tex", "tables.tex"]
 
 
 def test_bare_status_lists_the_sweeps_and_report_names_them(existing_db: Path, tmp_path: Path, monkeypatch):
