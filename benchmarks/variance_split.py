@@ -17,10 +17,13 @@ sigma_E^2 = mean over seed pairs of var_boot(m_i - m_j) / 2 and training noise S
 Power: a row against the baseline is a paired t-test over k seeds; a seed's difference has
 variance 2 (sigma_T^2 + sigma_E^2 J0 / J) for J val scenes (J0 measured), no correlation
 between the arms assumed. Without runs, --seed-sd and --baseline-mean give the seed spread
-(e.g. a finished study's LAW row) and --eval-share the part of it that is evaluation noise.
+(e.g. a finished study's LAW row); the evaluation part is then bounded by the reference
+planners' bootstrap.
 
     python benchmarks/variance_split.py --cache results/cache/<key> --seed-sd 0.47 --baseline-mean 1.04
     python benchmarks/variance_split.py --cache results/cache/<key> --db results/results.db --sweep variance-baseline
+    python benchmarks/variance_split.py --cache results/cache/<key> --db results/results.db \
+        --sweep paper-relational-grounding --row LAW      # the default study's own 3 baseline seeds
 """
 
 from __future__ import annotations
@@ -52,13 +55,17 @@ def reference_plans(cache, frames: np.ndarray) -> dict[str, np.ndarray]:
             "stand_still": StandStillPlanner().predict(len(frames))}
 
 
-def run_plans(db_url: str, sweep: str, results_dir: Path, frames: np.ndarray) -> dict[str, np.ndarray]:
+def run_plans(db_url: str, sweep: str, row: str, results_dir: Path, frames: np.ndarray) -> dict[str, np.ndarray]:
+    """The val plans of the completed runs of one row (one setting, one run per seed)."""
     from model.collision_breakdown import val_predictions
     from sweep.db import ResultsDB
 
-    runs = ResultsDB(db_url).runs(sweep)
+    members = ResultsDB(db_url).memberships(sweep)
+    members = members[members["row_label"] == row].drop_duplicates("run_id")
+    if len(members) == 0:
+        raise SystemExit(f"sweep {sweep!r} has no row {row!r}")
     out = {}
-    for rid, seed, status in zip(runs["id"], runs["seed"], runs["status"]):
+    for rid, seed, status in zip(members["run_id"], members["seed"], members["status"]):
         if status != "completed":
             continue
         v = val_predictions(results_dir / "runs" / str(rid), results_dir)
@@ -73,6 +80,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--cache", type=Path, required=True, help="the prepared cache (results/cache/<key>)")
     parser.add_argument("--db", help="results database (path or URL) holding trained runs of one setting")
     parser.add_argument("--sweep", default="variance-baseline")
+    parser.add_argument("--row", default="LAW", help="the row whose seeds are split (one setting)")
     parser.add_argument("--results-dir", type=Path, default=Path("results"))
     parser.add_argument("--bootstrap", type=int, default=4000, help="scene resamples")
     parser.add_argument("--effect", type=float, default=0.25, help="relative change to detect")
@@ -99,7 +107,8 @@ def main(argv: list[str] | None = None) -> int:
     plans = reference_plans(cache, frames)
     seeds = []
     if args.db:
-        runs = run_plans(args.db if "://" in args.db else f"sqlite:///{args.db}", args.sweep, args.results_dir, frames)
+        runs = run_plans(args.db if "://" in args.db else f"sqlite:///{args.db}", args.sweep, args.row,
+                         args.results_dir, frames)
         seeds = list(runs)
         plans.update(runs)
 
