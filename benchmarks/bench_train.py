@@ -262,13 +262,19 @@ def _compare(preset: str, args: argparse.Namespace, old_tree: Path, new_tree: Pa
         "old_fraction_of_peak": median("old", "fraction_of_peak"),
         "new_fraction_of_peak": median("new", "fraction_of_peak"),
         "speedup": ratio,
+        # Process CPU time per step: on a loaded machine, steadier than wall time.
+        "old_step_cpu_ms": median("old", "step_cpu_ms"),
+        "new_step_cpu_ms": median("new", "step_cpu_ms"),
+        "cpu_speedup": median("old", "step_cpu_ms") / median("new", "step_cpu_ms"),
     }
     if args.json:
         print(json.dumps(summary), flush=True)
     else:
         print(f"{preset}: new/old samples/s {ratio:.2f}x (medians of {args.repeats}: "
               f"{summary['old_samples_per_s']:.1f} -> {summary['new_samples_per_s']:.1f}; fraction of peak "
-              f"{100 * summary['old_fraction_of_peak']:.1f} % -> {100 * summary['new_fraction_of_peak']:.1f} %)")
+              f"{100 * summary['old_fraction_of_peak']:.1f} % -> {100 * summary['new_fraction_of_peak']:.1f} %); "
+              f"CPU time per step {summary['old_step_cpu_ms']:.1f} -> {summary['new_step_cpu_ms']:.1f} ms "
+              f"({summary['cpu_speedup']:.2f}x)")
 
 
 if __name__ == "__main__":
