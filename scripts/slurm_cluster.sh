@@ -54,6 +54,8 @@ up() {
     local dir=$1
     [ "$(id -u)" = 0 ] || die "the test cluster runs its daemons as root (SlurmUser=root)"
     install
+    # A throwaway cluster: no state from an earlier one in the same folder.
+    rm -rf "$dir"/state "$dir"/spool
     mkdir -p "$dir"/{state,spool,log}
     dir=$(cd "$dir" && pwd)
     local host cpus mem_mb
@@ -62,7 +64,7 @@ up() {
     # A little under the total, as slurmd refuses a node that reports less than configured.
     mem_mb=$(awk '/MemTotal/ {printf "%d", $2 / 1024 * 0.9}' /proc/meminfo)
     cat >"$dir/slurm.conf" <<EOF
-ClusterName=sgsweep$(date +%s)
+ClusterName=sgsweep
 SlurmctldHost=$host
 SlurmctldPort=$(free_port)
 SlurmdPort=$(free_port)

@@ -1,8 +1,9 @@
 """The `sweep` command: run a grid, show where a sweep stands, write its report.
 
     sweep run GRID [--dry-run] [--json] [--db URL] [--jobs N] [--retry-failed]
-                   [--retry-diverged] [--results-dir DIR] [--quiet]
+                   [--retry-diverged] [--results-dir DIR] [--quiet] [--backend local|slurm|ray] [--detach]
     sweep status [GRID | --sweep NAME] [--db URL] [--json]
+    sweep cancel [GRID | --sweep NAME] [--db URL]
     sweep report [GRID | --sweep NAME] [--db URL] [--out DIR] [--latex] [--markdown] [--csv] [--no-figures]
     sweep search GRID [--trials N] [--parallel P] [--confirm K] [--db URL] [--jobs N] [--json]
 
@@ -127,6 +128,11 @@ def run(
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="print only problems and the final line")] = False,
     launch: Annotated[str, typer.Option("--launch", help="how workers start: 'fork' from a preloaded server "
                                         "(fast; Linux) or 'exec' a new interpreter per run")] = "fork",
+    backend: Annotated[Optional[str], typer.Option("--backend", help="where runs train: local, slurm (a job "
+                                                   "array) or ray (a task per run); default: executor.backend")] = None,
+    detach: Annotated[bool, typer.Option("--detach", help="slurm: return once the job array is submitted")] = False,
+    cancel_removed: Annotated[bool, typer.Option("--cancel-removed", help="cancel the sweep's pending or running "
+                                                 "runs that no row of GRID asks for any more (their results stay)")] = False,
 ) -> None:
     """Train every run of GRID that is not finished yet (a rerun continues where it stopped)."""
     from sweep.execution.protocol import heartbeat_for
@@ -137,6 +143,11 @@ def run(
         if launch not in ("fork", "exec"):
             raise InputError(f"--launch: {launch!r} is not 'fork' or 'exec'")
         spec, runs = _load(grid)  # before anything touches the database
+        from sweep.execution.remote import resolve_backend
+
+        backend = resolve_backend(backend, spec.executor.backend)
+        if detach and backend == "local":
+            raise InputError("--detach needs --backend slurm or ray (a local sweep runs in this process)")
         url = resolve_db_url(db, results_dir)
         sqlite_path(url)
         if dry_run:
@@ -147,11 +158,13 @@ def run(
         raise fail(str(exc)) from None
 
     try:
+        removed = _removed_runs(database, spec.name, runs)
         database.register_sweep(spec, runs)
     except RuntimeError as exc:  # a run id already stored with another configuration
         raise fail(str(exc)) from None
     except KeyboardInterrupt:
         raise fail("interrupted before any run started", code=130) from None
+    _report_removed(database, spec.name, removed, cancel=cancel_removed, console=_err_console() if json_out else Console(highlight=False))
     ex = spec.executor
     settings = SweepSettings(
         results_dir=results_dir.resolve(),
@@ -176,10 +189,18 @@ def run(
     # Human output goes to stderr under --json so that stdout holds the JSON alone.
     console = Console(stderr=json_out, highlight=False)
     reporter = make_reporter(console, quiet=quiet, stale_after_s=ex.stale_after_s)
-    try:
-        outcome = SweepScheduler(database, spec.name, planned, settings, reporter).run()
-    except KeyboardInterrupt:  # before the scheduler took over the signals: nothing was started
-        raise fail("interrupted before any run started", code=130) from None
+    if backend != "local":
+        outcome = _run_on_engine(database, spec, planned, backend=backend, url=url, settings=settings,
+                                 reporter=reporter, detach=detach)
+        if detach and not outcome.interrupted and not outcome.prepare_returncode:
+            console.print(f"sweep {spec.name}: submitted; `sweep status --sweep {spec.name}` shows where it stands",
+                          markup=False, highlight=False)
+            raise typer.Exit(0)
+    else:
+        try:
+            outcome = SweepScheduler(database, spec.name, planned, settings, reporter).run()
+        except KeyboardInterrupt:  # before the scheduler took over the signals: nothing was started
+            raise fail("interrupted before any run started", code=130) from None
 
     if json_out:
         print(json.dumps(outcome.to_dict(), indent=2))
@@ -192,6 +213,52 @@ def run(
             line += " (interrupted: `sweep run` again continues)"
         console.print(line, markup=False, highlight=False)
     raise typer.Exit(outcome.exit_code)
+
+
+def _removed_runs(database: Any, sweep: str, runs: list) -> dict[str, Any]:
+    """The sweep's pending or running runs (before this registration) that no row of the grid
+    asks for any more: a row or table taken out of the file."""
+    from sweep.rows import read_runs
+
+    wanted = {r.id for r in runs}
+    return {rid: row for rid, row in read_runs(database, sweep).items()
+            if rid not in wanted and row.status in ("pending", "running")}
+
+
+def _report_removed(database: Any, sweep: str, removed: dict[str, Any], *, cancel: bool, console: Console) -> None:
+    if not removed:
+        return
+    running = sorted(rid for rid, r in removed.items() if r.status == "running")
+    pending = sorted(rid for rid, r in removed.items() if r.status == "pending")
+    console.print(f"{len(removed)} run(s) of sweep {sweep!r} that no row asks for any more: "
+                  f"{len(running)} running ({', '.join(running) or '-'}), {len(pending)} pending "
+                  f"({', '.join(pending) or '-'})", markup=False, highlight=False)
+    if not cancel:
+        if running:
+            console.print("they keep running; `--cancel-removed` stops them (their results stay)",
+                          markup=False, highlight=False)
+        return
+    from sweep.execution.cancel import cancel_runs
+
+    for line in cancel_runs(database, removed).lines(sweep):
+        console.print(line, markup=False, highlight=False)
+
+
+def _run_on_engine(database: Any, spec: Any, planned: list, *, backend: str, url: str, settings: Any,
+                   reporter: Any, detach: bool) -> Any:
+    """`sweep run --backend slurm|ray`: the engine trains, this process prepares and watches."""
+    from sweep.execution.remote import run_on_engine
+
+    try:
+        return run_on_engine(database, spec, planned, backend=backend, db_url=url, results_dir=settings.results_dir,
+                             reporter=reporter, detach=detach, retry_failed=settings.retry_failed,
+                             retry_diverged=settings.retry_diverged, progress=settings.progress)
+    except InputError as exc:
+        raise fail(str(exc)) from None
+    except RuntimeError as exc:  # the engine refused the submission (sbatch's or Ray's reason)
+        raise fail(str(exc), code=1) from None
+    except KeyboardInterrupt:  # while preparing or submitting: nothing of the sweep runs yet
+        raise fail("interrupted before the sweep was submitted", code=130) from None
 
 
 def _dry_run(spec: Any, runs: list, url: str, json_out: bool) -> None:
@@ -317,6 +384,31 @@ def status(
 
 
 @app.command()
+def cancel(
+    grid: Annotated[Optional[Path], typer.Argument(help="the grid YAML file (default: ./grid.yaml, else "
+                                                   "the database's only sweep; or use --sweep)")] = None,
+    sweep: Annotated[Optional[str], typer.Option("--sweep", help="the sweep's name in the database")] = None,
+    db: Annotated[Optional[str], typer.Option("--db", help="results database URL")] = None,
+    results_dir: Annotated[Path, typer.Option("--results-dir", help="where the default database lives")] = DEFAULT_RESULTS_DIR,
+) -> None:
+    """Stop the sweep's running runs and pending tasks on every backend (scancel for SLURM, the
+    database for Ray and other hosts, SIGTERM for this host's workers) and mark them cancelled;
+    `sweep run` again continues them from their checkpoints."""
+    from sweep.execution.cancel import cancel_sweep
+
+    try:
+        choice, database = choose_sweep(grid, sweep, resolve_db_url(db, results_dir))
+    except InputError as exc:
+        raise fail(str(exc)) from None
+    if choice.name is None:
+        raise fail(_which_sweep(choice.overview))
+    result = cancel_sweep(database, choice.name)
+    console = Console(highlight=False)
+    for line in result.lines(choice.name):
+        console.print(line, markup=False, highlight=False)
+
+
+@app.command()
 def report(
     grid: Annotated[Optional[Path], typer.Argument(help="the grid YAML file (default: ./grid.yaml, else "
                                                    "the database's only sweep; or use --sweep)")] = None,
@@ -381,6 +473,9 @@ def search(
         spec, runs = _load(grid)
         if spec.search is None:
             raise InputError(f"{grid}: the grid has no `search:` block (see docs/grid.md, Search)")
+        if spec.executor.backend != "local":
+            _err_console().print(f"note: `sweep search` trains its trials on this machine; executor.backend "
+                                 f"{spec.executor.backend} applies to `sweep run`", markup=False, highlight=False)
         url = resolve_db_url(db, results_dir)
         database = open_db(url, create=True)
         # The grid's sweep row: warm start reads its runs, --confirm adds a table to it. An

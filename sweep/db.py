@@ -523,6 +523,16 @@ class ResultsDB:
         with self._write() as conn:
             return conn.execute(update(Run).where(*cond).values(**values)).rowcount == 1
 
+    def release(self, run_id: str, *, attempt: int, error: str | None = None) -> bool:
+        """running -> pending on `attempt`, which no longer counts: the engine stopped the run
+        (a time limit near, a preemption), not a fault, and its next claim resumes it from its
+        checkpoint with the same attempt number. False when the run is no longer on `attempt`."""
+        cond = [Run.id == run_id, Run.status == RunStatus.RUNNING.value, Run.attempts == attempt]
+        values = {"status": RunStatus.PENDING.value, "attempts": Run.attempts - 1, "host": None, "pid": None,
+                  "heartbeat_at": None, "error": error}
+        with self._write() as conn:
+            return conn.execute(update(Run).where(*cond).values(**values)).rowcount == 1
+
     def stale_runs(self, *, stale_after_s: float) -> list[str]:
         """Running runs whose last heartbeat is older than `stale_after_s` (nothing changes)."""
         with self._read() as conn:

@@ -303,13 +303,57 @@ SeedsField = Annotated[
 ]
 
 
+# A SLURM partition, account or QOS: one word (sbatch gets it as one quoted argument anyway).
+SlurmWord = Annotated[str, Field(pattern=r"^[A-Za-z0-9_.:+@-]{1,200}$")]
+SbatchOption = Annotated[str, Field(pattern=r"^[a-z][a-z0-9-]{0,40}$")]
+SetupLine = Annotated[str, Field(min_length=1, max_length=2000, pattern=r"^[^\n\r]*$")]
+# sbatch options that the SLURM backend sets itself.
+_RESERVED_SBATCH = ("array", "output", "error", "open-mode", "signal", "job-name", "wrap", "parsable")
+
+
+class _Slurm(_Schema):
+    partition: SlurmWord | None = None
+    time_min: Annotated[int, Field(ge=1, le=525_600)] = 60
+    gpus_per_run: Annotated[int, Field(ge=0, le=64)] | None = None
+    cpus_per_run: Annotated[int, Field(ge=1, le=4096)] = 1
+    mem_gb: Annotated[float, Field(gt=0, le=65_536, allow_inf_nan=False)] | None = None
+    account: SlurmWord | None = None
+    qos: SlurmWord | None = None
+    constraint: Annotated[str, Field(pattern=r"^[A-Za-z0-9_.:+@&|()\[\]*,-]{1,300}$")] | None = None
+    array_parallelism: Annotated[int, Field(ge=1, le=100_000)] | None = None
+    signal_delay_s: Annotated[int, Field(ge=10, le=86_400)] = 120
+    extra: dict[SbatchOption, Annotated[str, Field(pattern=r"^[^\n\r]{0,500}$")] | int] = Field(default_factory=dict)
+    setup: list[SetupLine] = Field(default_factory=list)
+
+    @model_validator(mode="after")
+    def _consistent(self) -> "_Slurm":
+        taken = sorted(set(self.extra) & set(_RESERVED_SBATCH))
+        if taken:
+            raise PydanticCustomError("sbatch_reserved", "extra: {keys} are set by sgsweep itself",
+                                      {"keys": ", ".join(taken)})
+        if self.signal_delay_s >= self.time_min * 60:
+            raise PydanticCustomError("signal_delay", "signal_delay_s ({d}) must be under time_min ({t} min)",
+                                      {"d": self.signal_delay_s, "t": self.time_min})
+        return self
+
+
+class _Ray(_Schema):
+    address: Annotated[str, Field(pattern=r"^(local|auto|ray://[A-Za-z0-9_.:\[\]-]+|[A-Za-z0-9_.\[\]-]+:[0-9]{1,5})$")] = "local"
+    cpus_per_run: Annotated[float, Field(gt=0, le=4096, allow_inf_nan=False)] = 1.0
+    gpus_per_run: Annotated[float, Field(ge=0, le=64, allow_inf_nan=False)] | None = None
+    max_retries: Annotated[int, Field(ge=0, le=100)] = 3
+
+
 class _Executor(_Schema):
+    backend: Literal["local", "slurm", "ray"] = "local"
     jobs: Annotated[int, Field(ge=1, le=4096)] | None = None
     runs_per_gpu: Annotated[int, Field(ge=1, le=64)] = DEFAULT_RUNS_PER_GPU
     # GPUs (torch.distributed ranks) one run trains on; train.batch_size stays the global batch.
     gpus_per_run: Annotated[int, Field(ge=1, le=64)] = 1
     stale_after_s: Annotated[float, Field(gt=0, allow_inf_nan=False)] = DEFAULT_STALE_AFTER_S
     max_attempts: Annotated[int, Field(ge=1, le=100)] = DEFAULT_MAX_ATTEMPTS
+    slurm: _Slurm = Field(default_factory=_Slurm)
+    ray: _Ray = Field(default_factory=_Ray)
 
 
 class _Row(_Schema):
@@ -497,6 +541,47 @@ class _GridFile(_Schema):
 # --------------------------------------------------------------------------------------------
 
 
+def _executor_settings(ex: "_Executor") -> "ExecutorSettings":
+    d = ex.model_dump()
+    # A task asks its engine for the block's gpus_per_run, else for executor.gpus_per_run where
+    # the file sets it (a run's ranks), else for none: a grid that never mentions GPUs runs
+    # on CPU nodes as it does here.
+    gpus = ex.gpus_per_run if "gpus_per_run" in ex.model_fields_set else 0
+    slurm_d, ray_d = d.pop("slurm"), d.pop("ray")
+    slurm = SlurmSettings(**{**slurm_d, "setup": tuple(ex.slurm.setup),
+                             "gpus_per_run": gpus if slurm_d["gpus_per_run"] is None else slurm_d["gpus_per_run"]})
+    ray = RaySettings(**{**ray_d, "gpus_per_run": float(gpus if ray_d["gpus_per_run"] is None else ray_d["gpus_per_run"])})
+    return ExecutorSettings(**d, slurm=slurm, ray=ray)
+
+
+@dataclass(frozen=True)
+class SlurmSettings:
+    """`executor.slurm`: what each array task (an agent training one run) asks SLURM for."""
+
+    partition: str | None = None
+    time_min: int = 60
+    gpus_per_run: int = 0  # the block's, else executor.gpus_per_run where the file sets it, else 0
+    cpus_per_run: int = 1
+    mem_gb: float | None = None
+    account: str | None = None
+    qos: str | None = None
+    constraint: str | None = None
+    array_parallelism: int | None = None  # at most this many tasks at once
+    signal_delay_s: int = 120  # USR2 this long before the time limit
+    extra: Mapping[str, str | int] = field(default_factory=dict)  # more sbatch options, by name
+    setup: tuple[str, ...] = ()  # shell lines run before each task (module load, activate)
+
+
+@dataclass(frozen=True)
+class RaySettings:
+    """`executor.ray`: where the Ray cluster is and what each run's task asks it for."""
+
+    address: str = "local"  # local: a Ray instance started here; auto; ray://host:10001; host:port
+    cpus_per_run: float = 1.0
+    gpus_per_run: float = 0.0  # the block's, else executor.gpus_per_run where the file sets it, else 0
+    max_retries: int = 3  # times Ray reruns a task whose worker process died
+
+
 @dataclass(frozen=True)
 class ExecutorSettings:
     jobs: int | None  # concurrent runs; None: one per GPU slot, or by CPU cores
@@ -504,6 +589,17 @@ class ExecutorSettings:
     stale_after_s: float
     max_attempts: int
     gpus_per_run: int = 1  # ranks per run (a slot of that many GPUs; SLURM/Ray: the task's request)
+    backend: str = "local"  # local | slurm | ray (`--backend` wins)
+    slurm: SlurmSettings = field(default_factory=SlurmSettings)
+    ray: RaySettings = field(default_factory=RaySettings)
+
+    def to_dict(self) -> dict[str, Any]:
+        import dataclasses
+
+        out = dataclasses.asdict(self)
+        out["slurm"]["extra"] = dict(self.slurm.extra)
+        out["slurm"]["setup"] = list(self.slurm.setup)
+        return out
 
 
 @dataclass(frozen=True)
@@ -629,7 +725,7 @@ class SweepSpec:
             "paper": self.paper,
             "base": self.base,
             "seeds": list(self.seeds),
-            "executor": dict(self.executor.__dict__),
+            "executor": self.executor.to_dict(),
             "baseline": self.baseline,
             "tables": [
                 {
@@ -970,7 +1066,7 @@ def _build(g: _GridFile, source: _Source, errors: _Errors, path: Path | None, sh
         paper=g.paper,
         base=base,
         seeds=seeds,
-        executor=ExecutorSettings(**g.executor.model_dump()),
+        executor=_executor_settings(g.executor),
         baseline=g.baseline,
         tables=tuple(tables),
         search=search,

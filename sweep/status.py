@@ -90,6 +90,7 @@ class RunningRun:
     loss: float | None
     samples_per_s: float | None
     stale: bool
+    job: str | None = None  # the cluster engine's task (a SLURM array task, a Ray task), where one runs it
 
 
 @dataclass
@@ -289,6 +290,7 @@ def build_status(
             steps_per_epoch=p.get("steps_per_epoch"), loss=run_loss(p),
             samples_per_s=p.get("samples_per_s"),
             stale=hb_age is not None and hb_age > stale_after_s,
+            job=p.get("engine_job"),
         )
         (stale if info.stale else running).append(info)
 
@@ -368,8 +370,10 @@ def preparation_table(st: SweepStatus) -> Table:
 def running_table(running: list[RunningRun], title: str = "running") -> Table:
     tbl = Table(title=title, title_justify="left", show_edge=False, pad_edge=False)
     tbl.add_column("run", no_wrap=True)
-    for col in ("row", "seed", "device", "epoch", "step", "loss", "samples/s", "heartbeat"):
-        tbl.add_column(col, justify="right" if col not in ("row", "device") else "left")
+    jobs = any(r.job for r in running)
+    cols = ("row", "seed", "device") + (("job",) if jobs else ()) + ("epoch", "step", "loss", "samples/s", "heartbeat")
+    for col in cols:
+        tbl.add_column(col, justify="right" if col not in ("row", "device", "job") else "left")
     for r in running:
         epoch = f"{r.epoch}/{r.epochs}" if r.epoch is not None else "-"
         step = f"{r.step}/{r.steps_per_epoch}" if r.step is not None else "-"
@@ -378,7 +382,8 @@ def running_table(running: list[RunningRun], title: str = "running") -> Table:
         where = r.device or "-"
         if r.host:
             where = f"{r.host}:{r.pid}/{where}" if r.pid else f"{r.host}/{where}"
-        tbl.add_row(r.run_id, "; ".join(r.labels) or "-", str(r.seed), where, epoch, step, loss, sps,
+        job = ((r.job or "-",) if jobs else ())
+        tbl.add_row(r.run_id, "; ".join(r.labels) or "-", str(r.seed), where, *job, epoch, step, loss, sps,
                     f"{format_duration(r.heartbeat_age_s)} ago")
     return tbl
 

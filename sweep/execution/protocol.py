@@ -16,6 +16,17 @@ EXIT_FAILED = 1  # the run failed (its traceback is in the database and worker.l
 EXIT_INPUT = 2  # the run's configuration is invalid
 EXIT_NOT_CLAIMED = 3  # the run belongs to another process (claimed elsewhere, or re-queued as stale)
 EXIT_CANCELLED = 128 + signal.SIGTERM  # stopped by SIGTERM / SIGINT, as a shell reports it
+EXIT_PREEMPTED = 128 + signal.SIGUSR2  # stopped by PREEMPT_SIGNAL; the run went back to the queue
+
+# What a cluster engine sends before a time limit or at preemption (SLURM's and submitit's
+# USR2): the worker stops at its next step and hands its run back without counting an attempt.
+PREEMPT_SIGNAL = signal.SIGUSR2
+# The engine's name for the task a worker runs in (a SLURM array task "12345_7"), set by the
+# SLURM and Ray backends; the worker records it in its progress for `sweep status`.
+ENGINE_JOB_ENV = "SGSWEEP_ENGINE_JOB"
+# The results database URL for a worker started without --db (the cluster backends pass it
+# this way, so that a password never appears on a command line).
+DB_ENV = "SGSWEEP_DB"
 
 DEFAULT_HEARTBEAT_S = 5.0
 # A run whose heartbeat is older than this is presumed lost and re-queued. Far above the

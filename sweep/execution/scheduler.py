@@ -45,6 +45,7 @@ from sweep.execution.protocol import (
     DEFAULT_MAX_ATTEMPTS,
     DEFAULT_RUNS_PER_GPU,
     DEFAULT_STALE_AFTER_S,
+    PREEMPT_SIGNAL,
     run_dir_for,
 )
 from sweep.execution.slots import Slot, detect_gpus, plan_slots
@@ -121,6 +122,7 @@ class ResultsStore(Protocol):
     def get_run(self, run_id: str) -> dict | None: ...
     def finish(self, run_id: str, status: str, *, error: str | None = None, train_seconds: float | None = None,
                attempt: int | None = None) -> bool: ...
+    def release(self, run_id: str, *, attempt: int, error: str | None = None) -> bool: ...
     def requeue_stale(self, *, stale_after_s: float, max_attempts: int) -> list[str]: ...
     def heartbeat(self, run_id: str, *, pid: int, progress: dict | None = None, attempt: int | None = None) -> bool: ...
     def reset(self, run_ids: Iterable[str], *, from_statuses: Iterable[str]) -> int: ...
@@ -274,6 +276,7 @@ class SweepScheduler:
         self.prepare_configs = list(prepare_configs)
         self.active: dict[str, WorkerProcess] = {}
         self._signals = 0
+        self._preempted = False
         self._base_env = dict(os.environ)
         self._exec = ExecLauncher(worker_argv or default_worker_argv(settings), self._base_env)
         self.launcher: Launcher = self._exec
@@ -287,16 +290,26 @@ class SweepScheduler:
     def _on_signal(self, signum: int, frame: Any) -> None:  # noqa: ARG002 - signal API
         self._signals += 1
 
-    def _install_signals(self) -> tuple[Any, Any] | None:
+    def _on_preempt(self, signum: int, frame: Any) -> None:  # noqa: ARG002 - signal API
+        # The engine's "time limit near / preempted": stop as for SIGTERM, but the workers hand
+        # their runs back without counting an attempt. A repeat (SLURM signals every process
+        # of the task, and the task passes it on) is the same request, not a second Ctrl-C.
+        if not self._preempted:
+            self._preempted = True
+            self._signals += 1
+
+    def _install_signals(self) -> tuple[Any, Any, Any] | None:
         if not self.install_signal_handlers:
             return None
-        return signal.signal(signal.SIGINT, self._on_signal), signal.signal(signal.SIGTERM, self._on_signal)
+        return (signal.signal(signal.SIGINT, self._on_signal), signal.signal(signal.SIGTERM, self._on_signal),
+                signal.signal(PREEMPT_SIGNAL, self._on_preempt))
 
     @staticmethod
-    def _restore_signals(old: tuple[Any, Any] | None) -> None:
+    def _restore_signals(old: tuple[Any, Any, Any] | None) -> None:
         if old is not None:
             signal.signal(signal.SIGINT, old[0])
             signal.signal(signal.SIGTERM, old[1])
+            signal.signal(PREEMPT_SIGNAL, old[2])
 
     def request_stop(self) -> None:
         """Stop as Ctrl-C would (used by embedding code and tests)."""
@@ -463,9 +476,11 @@ class SweepScheduler:
             loop.stopping_since = now
             outcome.interrupted = True
             loop.queue.clear()
-            self.reporter.note(f"stopping: asking {len(self.active)} worker(s) to stop (Ctrl-C again to kill)")
+            self.reporter.note(f"stopping: asking {len(self.active)} worker(s) to stop (Ctrl-C again to kill)"
+                               if not self._preempted else
+                               f"preempted: {len(self.active)} worker(s) hand their runs back to the queue")
             for wp in self.active.values():
-                signal_group(wp.popen, signal.SIGTERM)
+                signal_group(wp.popen, PREEMPT_SIGNAL if self._preempted else signal.SIGTERM)
                 wp.term_sent_at = now
         if loop.stopping_since is not None and self.active and (
             self._signals > 1 or now - loop.stopping_since > self.settings.grace_s
@@ -606,6 +621,9 @@ class SweepScheduler:
         if row is None or row["status"] != RunStatus.RUNNING or int(row["attempts"]) != wp.attempt:
             return False  # settled by the worker, or re-queued as stale and claimed elsewhere
         how = describe_exit(rc)
+        if interrupted and self._preempted:
+            self.db.release(wp.run_id, attempt=wp.attempt, error=f"preempted: worker {how}; re-queued")
+            return False
         if interrupted:
             self.db.finish(wp.run_id, RunStatus.CANCELLED, error=f"interrupted: worker {how}", attempt=wp.attempt)
             return False

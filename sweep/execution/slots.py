@@ -34,12 +34,20 @@ class Slot:
         return f"{self.device}" if self.device != "cpu" else f"cpu x{self.threads * self.ranks}"
 
 
+# The cores a cluster engine granted this process, where it does not narrow the affinity mask
+# itself (SLURM without task/affinity, Ray): set by the SLURM and Ray backends for their agents.
+CPUS_ENV = "SGSWEEP_CPUS"
+
+
 def available_cpus() -> int:
-    """Cores this process may run on (the affinity mask, which containers and taskset narrow)."""
+    """Cores this process may run on: the affinity mask (which containers and taskset narrow),
+    or fewer where an engine granted fewer ($SGSWEEP_CPUS)."""
     try:
-        return max(1, len(os.sched_getaffinity(0)))
+        n = max(1, len(os.sched_getaffinity(0)))
     except AttributeError:  # not Linux
-        return max(1, os.cpu_count() or 1)
+        n = max(1, os.cpu_count() or 1)
+    granted = os.environ.get(CPUS_ENV, "")
+    return min(n, int(granted)) if granted.isdigit() and int(granted) > 0 else n
 
 
 def parse_visible_devices(value: str) -> list[str]:

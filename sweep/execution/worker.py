@@ -38,6 +38,10 @@ from sweep.execution.protocol import (
     EXIT_INPUT,
     EXIT_NOT_CLAIMED,
     EXIT_OK,
+    EXIT_PREEMPTED,
+    DB_ENV,
+    ENGINE_JOB_ENV,
+    PREEMPT_SIGNAL,
     run_dir_for,
 )
 
@@ -71,6 +75,7 @@ class SignalGuard:
     def install(self) -> None:
         signal.signal(signal.SIGTERM, self._handle)
         signal.signal(signal.SIGINT, self._handle)
+        signal.signal(PREEMPT_SIGNAL, self._handle)
         signal.signal(signal.SIGALRM, self._deadline)
 
     def _handle(self, signum: int, frame: Any) -> None:  # noqa: ARG002 - signal API
@@ -216,6 +221,9 @@ def run_worker(args: argparse.Namespace, started: float) -> int:
     run_dir.mkdir(parents=True, exist_ok=True)
     log(f"worker pid={pid} host={host} run={args.run_id} attempt={args.attempt} "
         f"threads={args.threads} CUDA_VISIBLE_DEVICES={os.environ.get('CUDA_VISIBLE_DEVICES', '<unset>')}")
+    engine_job = os.environ.get(ENGINE_JOB_ENV) or None
+    if engine_job:
+        log(f"running in {engine_job}")
 
     from sweep.db import ResultsDB
 
@@ -232,12 +240,17 @@ def run_worker(args: argparse.Namespace, started: float) -> int:
     heartbeat = Heartbeat(db, args.run_id, pid=pid, interval_s=args.heartbeat_s, attempt=attempt)
     epoch: dict[str, Any] = {"now": None, "first": None}
     try:
-        heartbeat.update(phase="starting", attempt=attempt)
+        heartbeat.update(phase="starting", attempt=attempt, **({"engine_job": engine_job} if engine_job else {}))
         heartbeat.start()
         ending = _train(args, db, run_dir, results_dir, guard, heartbeat, epoch, started)
     except Cancelled as c:
-        ending = Ending("cancelled", EXIT_CANCELLED, error=f"cancelled by {c} at epoch {epoch['now']}",
-                        message=f"cancelled by {c} at epoch {epoch['now']}; a rerun resumes from the last checkpoint")
+        if c.signum == PREEMPT_SIGNAL:
+            ending = Ending("released", EXIT_PREEMPTED, error=f"preempted ({c}) at epoch {epoch['now']}; re-queued",
+                            message=f"preempted ({c}) at epoch {epoch['now']}: the run goes back to the queue "
+                                    "and resumes from its last checkpoint")
+        else:
+            ending = Ending("cancelled", EXIT_CANCELLED, error=f"cancelled by {c} at epoch {epoch['now']}",
+                            message=f"cancelled by {c} at epoch {epoch['now']}; a rerun resumes from the last checkpoint")
     except LostClaim as exc:
         ending = Ending(None, EXIT_NOT_CLAIMED, message=f"stopped: {exc}")
     except Exception as exc:
@@ -245,8 +258,12 @@ def run_worker(args: argparse.Namespace, started: float) -> int:
     # From here on a signal waits: the outcome is recorded whole, then the worker exits.
     guard.defer()
     heartbeat.stop()
-    if ending.status is not None and not db.finish(args.run_id, ending.status, attempt=attempt, error=ending.error,
-                                                   train_seconds=ending.train_seconds):
+    if ending.status == "released":
+        recorded = attempt is not None and db.release(args.run_id, attempt=attempt, error=ending.error)
+    else:
+        recorded = ending.status is None or db.finish(args.run_id, ending.status, attempt=attempt,
+                                                      error=ending.error, train_seconds=ending.train_seconds)
+    if not recorded:
         log(f"could not record {ending.status}: the run is no longer this worker's")
     log(ending.message)
     return ending.code
@@ -391,7 +408,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m sweep.execution.worker", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
     r = sub.add_parser("run", help="train one run of the results database")
-    r.add_argument("--db", required=True, help="SQLAlchemy URL of the results database")
+    r.add_argument("--db", default=None, help=f"SQLAlchemy URL of the results database (default: ${DB_ENV})")
     r.add_argument("--run-id", required=True)
     r.add_argument("--results-dir", default="results")
     r.add_argument("--claimed", action="store_true", help="the caller already claimed the run")
@@ -422,6 +439,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.command == "run" and (args.trial is None) != (args.study is None):
         parser.error("--study and --trial go together")
+    if args.command == "run" and not args.db:
+        args.db = os.environ.get(DB_ENV) or parser.error(f"--db or ${DB_ENV} names the results database")
     if args.command == "run":
         return run_worker(args, started)
     return prepare_all(args)

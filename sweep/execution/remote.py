@@ -1,0 +1,258 @@
+"""A sweep on a cluster engine (SLURM, Ray): prepare here, submit tasks, watch the database.
+
+The engine places the tasks; the database stays the single source of truth. The driver
+submits one task per unfinished run (never more), each training its run through the worker
+(claim, heartbeat, resume from checkpoint, record), then shows the live view from the
+database until every run has ended. A run whose task handed it back (a crash, a lost node, a
+preemption) is trained again by its requeued task, or, once every task has ended, by a new
+round of tasks for exactly those runs, as long as each round finishes something.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Protocol
+
+from model.errors import InputError
+
+from sweep.execution.cancel import CANCEL_NOTE
+from sweep.execution.launchers import WORKER_MODULE
+from sweep.execution.preparation import configs_file
+from sweep.execution.protocol import heartbeat_for, run_dir_for
+from sweep.execution.scheduler import PlannedRun, SweepOutcome
+from sweep.execution.slots import Slot
+from sweep.execution.tasks import TaskCommand
+from sweep.rows import RunRow, last_line, read_runs
+from sweep.states import CLAIMABLE, FINISHED
+
+
+class Engine(Protocol):
+    """What the driver needs of a cluster engine."""
+
+    name: str
+
+    def submit(self, commands: list[TaskCommand]) -> str: ...  # one task per command; what was submitted
+    def live_tasks(self) -> int: ...  # tasks submitted by this driver that have not ended
+    def stop(self) -> None: ...  # Ctrl-C: what the engine does with its tasks
+    def interrupt_message(self) -> str: ...
+    def close(self) -> None: ...
+
+
+@dataclass(frozen=True)
+class DriverSettings:
+    stale_after_s: float
+    max_attempts: int
+    refresh_s: float = 2.0
+    detach: bool = False
+    # Rounds of tasks in a row that may end without finishing any run before the driver gives up.
+    idle_rounds: int = 2
+
+
+def engine_slot(row: RunRow) -> Slot:
+    """A run's place as the live view shows it: its node and device."""
+    return Slot(index=0, device=f"{row.host or '?'}:{row.device or '?'}", threads=0)
+
+
+def retried(row: RunRow) -> bool:
+    """A run its task handed back to the queue (pending, or cancelled by its worker's death),
+    as opposed to one a person stopped (Ctrl-C, SIGTERM, `sweep cancel`)."""
+    return row.status == "pending" or (row.status == "cancelled" and (row.error or "").endswith("re-queued"))
+
+
+def drive(db: Any, sweep: str, runs: Sequence[PlannedRun], engine: Engine, reporter: Any,
+          settings: DriverSettings, task_commands: Callable[[list[str]], list[TaskCommand]]) -> SweepOutcome:
+    """Submit a task per unfinished run and watch until each run ends (or, detached, return).
+
+    `task_commands(run_ids)` gives the commands of the tasks that train those runs (one each)."""
+    t0 = time.monotonic()
+    by_id = {r.id: r for r in runs}
+    order = [r.id for r in runs]
+    outcome = SweepOutcome(sweep=sweep, slots=[], statuses={}, trained=[])
+
+    def statuses(rows: dict[str, RunRow]) -> dict[str, str]:
+        return {rid: rows[rid].status for rid in order if rid in rows}
+
+    db.requeue_stale(stale_after_s=settings.stale_after_s, max_attempts=settings.max_attempts)
+    rows = read_runs(db, sweep)
+    todo = [rid for rid in order if rows.get(rid) and rows[rid].status in CLAIMABLE]
+    held = [rid for rid in order if rows.get(rid) and rows[rid].status == "running"]
+    if not todo and not held:
+        done = sum(1 for rid in order if rows.get(rid) and rows[rid].status in FINISHED)
+        reporter.note(f"nothing to train: all {len(order)} runs of sweep {sweep!r} are finished ({done} finished)")
+        outcome.statuses = statuses(rows)
+        return outcome
+    if todo:
+        what = engine.submit(task_commands(todo))
+        reporter.note(f"submitted {what} for {len(todo)} unfinished run(s) of sweep {sweep!r}")
+    if settings.detach:
+        outcome.statuses = statuses(rows)
+        outcome.detached = True
+        return outcome
+
+    reporter.start(sweep, [], by_id, len(todo))
+    seen = {rid: (rows[rid].status, rows[rid].attempts) for rid in order if rid in rows}
+    # Runs a `sweep cancel` marked before this driver started are being continued now; a mark
+    # made while it watches (a new attempt, or a run it saw running) stops it.
+    marked_before = {(rid, r.attempts) for rid, r in rows.items() if r.error == CANCEL_NOTE}
+
+    def cancelled_by_hand(rows: dict[str, RunRow]) -> bool:
+        return any(r.status == "cancelled" and r.error == CANCEL_NOTE and (rid, r.attempts) not in marked_before
+                   for rid, r in rows.items() if rid in by_id)
+
+    idle_rounds = 0
+    finished_at_round = sum(1 for rid in order if rows.get(rid) and rows[rid].status in FINISHED)
+    try:
+        while True:
+            time.sleep(settings.refresh_s)
+            db.requeue_stale(stale_after_s=settings.stale_after_s, max_attempts=settings.max_attempts)
+            rows = read_runs(db, sweep)
+            for rid in order:
+                row = rows.get(rid)
+                if row is None:
+                    continue
+                now = (row.status, row.attempts)
+                if now != seen.get(rid):
+                    if row.status == "running":
+                        reporter.launched(by_id[rid], engine_slot(row), row.attempts)
+                        if rid not in outcome.trained:
+                            outcome.trained.append(rid)
+                    elif seen.get(rid, ("",))[0] == "running" and retried(row):
+                        reporter.note(f"↻ {rid}: handed back ({last_line(row.error) or row.status}); "
+                                      "the next task resumes it from its checkpoint")
+                    elif seen.get(rid, ("",))[0] == "running":
+                        reporter.exited(by_id[rid], row, 0, False)
+                    seen[rid] = now
+            reporter.refresh(rows, {})
+            if cancelled_by_hand(rows):
+                outcome.interrupted = True
+                reporter.note(f"sweep {sweep!r} was cancelled (`sweep cancel`): stopping its tasks")
+                engine.stop()
+                break
+            unfinished = [rid for rid in order if rows.get(rid) and rows[rid].status not in FINISHED]
+            if not unfinished:
+                break
+            if engine.live_tasks():
+                continue
+            # The rows again: a task that ended since they were read has recorded its run.
+            rows = read_runs(db, sweep)
+            unfinished = [rid for rid in order if rows.get(rid) and rows[rid].status not in FINISHED]
+            if not unfinished or cancelled_by_hand(rows):
+                continue
+            # Every task has ended. Runs held elsewhere (another driver's tasks) go stale in
+            # time if their task is gone; runs handed back by a task (a crash, a lost node, a
+            # preemption) get new tasks while rounds finish something. Runs a person cancelled
+            # wait for the next `sweep run`.
+            todo = [rid for rid in unfinished if retried(rows[rid])]
+            if not todo:
+                if any(rows[rid].status == "running" for rid in unfinished):
+                    continue
+                reporter.note(f"{len(unfinished)} run(s) cancelled; `sweep run` again continues them")
+                break
+            finished = len(order) - len(unfinished)
+            idle_rounds = 0 if finished > finished_at_round else idle_rounds + 1
+            finished_at_round = finished
+            if idle_rounds >= settings.idle_rounds:
+                reporter.note(f"{len(todo)} run(s) still unfinished after {idle_rounds} round(s) of tasks that "
+                              f"finished none; see the tasks' logs ({engine.name})")
+                break
+            what = engine.submit(task_commands(todo))
+            reporter.note(f"every task has ended with {len(todo)} run(s) unfinished: submitted {what}")
+    except KeyboardInterrupt:
+        outcome.interrupted = True
+        reporter.note("interrupted")
+        engine.stop()
+        reporter.note(engine.interrupt_message())
+    finally:
+        reporter.stop()
+        outcome.wall_s = time.monotonic() - t0
+    outcome.statuses = statuses(read_runs(db, sweep))
+    return outcome
+
+
+# ----------------------------------------------------------------------------- engines and tasks
+
+BACKENDS = ("local", "slurm", "ray")
+
+
+def resolve_backend(cli_value: str | None, grid_value: str) -> str:
+    """`--backend` wins over the grid's executor.backend."""
+    backend = cli_value or grid_value
+    if backend not in BACKENDS:
+        raise InputError(f"--backend: {backend!r} is not one of {', '.join(BACKENDS)}")
+    return backend
+
+
+def make_engine(backend: str, executor: Any, *, sweep: str, results_dir: Path, env: dict[str, str]) -> Engine:
+    """The SLURM or Ray engine for a grid's executor settings."""
+    if backend == "slurm":
+        from sweep.execution.slurm import SlurmEngine
+
+        return SlurmEngine(executor.slurm, sweep=sweep, results_dir=results_dir, env=env)
+    if backend == "ray":
+        from sweep.execution.ray_backend import RayEngine
+
+        return RayEngine(executor.ray, sweep=sweep, env=env)
+    raise ValueError(f"no engine for backend {backend!r}")
+
+
+def worker_commands(results_dir: Path, *, heartbeat_s: float) -> Callable[[list[str]], list[TaskCommand]]:
+    """Task commands that each train one given run (the worker, which claims it and resumes it
+    from its checkpoint), logging to its worker.log; the database URL comes from the task's
+    environment (SGSWEEP_DB)."""
+
+    def commands(run_ids: list[str]) -> list[TaskCommand]:
+        return [TaskCommand(argv=(sys.executable, "-m", WORKER_MODULE, "run", "--run-id", rid, "--results-dir",
+                                  str(results_dir), "--heartbeat-s", f"{heartbeat_s:g}"),
+                            log_path=str(run_dir_for(results_dir, rid) / "worker.log"))
+                for rid in run_ids]
+
+    return commands
+
+
+def prepare_shared_data(configs: Sequence[dict], results_dir: Path, *, progress: bool) -> int:
+    """The sweep's shared data (world, cache, texts, embeddings), prepared here before any
+    task starts, in a child process as for the local executor; its exit status."""
+    with configs_file(configs, results_dir) as path:
+        argv = [sys.executable, "-m", WORKER_MODULE, "prepare", "--configs", str(path), "--results-dir",
+                str(results_dir), "--progress" if progress else "--no-progress"]
+        return subprocess.run(argv, stdin=subprocess.DEVNULL, stdout=sys.stderr, check=False).returncode
+
+
+def run_on_engine(database: Any, spec: Any, planned: Sequence[PlannedRun], *, backend: str, db_url: str,
+                  results_dir: Path, reporter: Any, detach: bool, retry_failed: bool = False,
+                  retry_diverged: bool = False, progress: bool = False,
+                  task_commands: Callable[[list[str]], list[TaskCommand]] | None = None) -> SweepOutcome:
+    """`sweep run --backend slurm|ray`: prepare here, submit the tasks, watch (or detach)."""
+    ex = spec.executor
+    order = [r.id for r in planned]
+    retry_from = [st for st, on in (("failed", retry_failed), ("diverged", retry_diverged)) if on]
+    if retry_from:
+        rows = read_runs(database, spec.name)
+        ids = [rid for rid in order if rows.get(rid) and rows[rid].status in retry_from]
+        if ids:
+            n = database.reset(ids, from_statuses=retry_from)
+            reporter.note(f"reset {n} {'/'.join(retry_from)} run(s) for a retry")
+    rows = read_runs(database, spec.name)
+    todo = [r for r in planned if rows.get(r.id) and rows[r.id].status in CLAIMABLE]
+    # The engine is set up first: a missing client or an unreachable cluster is reported before
+    # minutes of preparation.
+    engine = make_engine(backend, ex, sweep=spec.name, results_dir=results_dir, env={"SGSWEEP_DB": db_url})
+    try:
+        if todo:
+            reporter.note(f"preparing shared data for {len(todo)} run(s)")
+            rc = prepare_shared_data([r.config for r in todo], results_dir, progress=progress)
+            if rc != 0:
+                outcome = SweepOutcome(sweep=spec.name, slots=[], statuses={}, trained=[], prepare_returncode=rc)
+                reporter.note(f"preparation failed (exit {rc}); nothing was submitted")
+                outcome.statuses = {rid: rows[rid].status for rid in order if rid in rows}
+                return outcome
+        commands = task_commands or worker_commands(results_dir, heartbeat_s=heartbeat_for(ex.stale_after_s))
+        settings = DriverSettings(stale_after_s=ex.stale_after_s, max_attempts=ex.max_attempts, detach=detach)
+        return drive(database, spec.name, planned, engine, reporter, settings, commands)
+    finally:
+        engine.close()

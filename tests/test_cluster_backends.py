@@ -1,0 +1,227 @@
+"""The cluster backends' parts that need no engine: the grid's executor blocks, the sbatch
+options they become, a released run, and the driver's rounds of tasks against a stand-in engine
+over a real results database."""
+
+from __future__ import annotations
+
+import signal
+from pathlib import Path
+
+import pytest
+
+from model.errors import InputError
+from sweep.db import ResultsDB
+from sweep.execution.cancel import CANCEL_NOTE
+from sweep.execution.protocol import PREEMPT_SIGNAL
+from sweep.execution.remote import DriverSettings, drive, resolve_backend
+from sweep.execution.scheduler import PlannedRun
+from sweep.execution.slurm import sbatch_parameters
+from sweep.grid import expand, load_grid_text
+
+GRID = """\
+name: cluster
+seeds: {count: 2}
+baseline: LAW
+tables:
+  t:
+    include:
+      - {label: LAW, target: none}
+      - {label: SG, target: scene_graph, lambda_sg: 0.1}
+"""
+
+
+def _grid(executor: str = "") -> str:
+    return GRID + (f"executor:\n{executor}" if executor else "")
+
+
+def test_executor_blocks_parse_and_default_to_local():
+    spec = load_grid_text(_grid())
+    assert spec.executor.backend == "local"
+    spec = load_grid_text(_grid("""\
+  backend: slurm
+  slurm:
+    partition: gpu
+    time_min: 240
+    cpus_per_run: 8
+    mem_gb: 32
+    array_parallelism: 4
+    extra: {mail-type: FAIL}
+    setup: [module load cuda/12.4]
+  ray: {address: "ray://head:10001", cpus_per_run: 2, gpus_per_run: 0.5}
+"""))
+    ex = spec.executor
+    assert ex.backend == "slurm"
+    assert (ex.slurm.partition, ex.slurm.time_min, ex.slurm.mem_gb, ex.slurm.array_parallelism) == ("gpu", 240, 32.0, 4)
+    assert ex.slurm.setup == ("module load cuda/12.4",)
+    assert (ex.ray.address, ex.ray.cpus_per_run, ex.ray.gpus_per_run) == ("ray://head:10001", 2.0, 0.5)
+    assert spec.to_dict()["executor"]["slurm"]["extra"] == {"mail-type": "FAIL"}
+
+
+@pytest.mark.parametrize("block, where", [
+    ("  backend: kubernetes\n", "executor.backend"),
+    ("  slurm: {partition: 'gpu; rm -rf /'}\n", "executor.slurm.partition"),
+    ("  slurm: {extra: {array: '0-3'}}\n", "set by sgsweep itself"),
+    ("  slurm: {time_min: 1, signal_delay_s: 120}\n", "must be under time_min"),
+    ("  slurm: {setup: [\"a\\nb\"]}\n", "executor.slurm.setup"),
+    ("  slurm: {cpus_per_run: 0}\n", "executor.slurm.cpus_per_run"),
+    ("  ray: {address: nowhere}\n", "executor.ray.address"),
+    ("  ray: {gpus_per_run: -1}\n", "executor.ray.gpus_per_run"),
+    ("  slurm: {partitoin: gpu}\n", "did you mean 'partition'"),
+])
+def test_bad_executor_blocks_name_the_key(block, where):
+    with pytest.raises(InputError) as err:
+        load_grid_text(_grid(block))
+    assert where in str(err.value)
+
+
+def test_command_line_backend_wins_and_is_checked():
+    assert resolve_backend(None, "slurm") == "slurm"
+    assert resolve_backend("ray", "slurm") == "ray"
+    assert resolve_backend("local", "ray") == "local"
+    with pytest.raises(InputError, match="--backend"):
+        resolve_backend("pbs", "local")
+
+
+def test_sbatch_parameters_are_submitits_names_for_the_block():
+    slurm = load_grid_text(_grid("""\
+  slurm: {partition: gpu, time_min: 90, gpus_per_run: 2, cpus_per_run: 4, mem_gb: 1.5, account: lab,
+          qos: high, constraint: "a100&ib", array_parallelism: 3, extra: {mail-type: FAIL}, setup: [echo hi]}
+""")).executor.slurm
+    p = sbatch_parameters(slurm, job_name="sgsweep.cluster")
+    assert p == {"job_name": "sgsweep.cluster", "time": 90, "cpus_per_task": 4, "gpus_per_node": 2, "mem": "1536MB",
+                 "partition": "gpu", "account": "lab", "qos": "high", "constraint": "a100&ib",
+                 "array_parallelism": 3, "signal_delay_s": 120, "stderr_to_stdout": True, "setup": ["echo hi"],
+                 "additional_parameters": {"mail-type": "FAIL"}}
+
+
+@pytest.fixture
+def db(tmp_path: Path):
+    spec = load_grid_text(GRID)
+    runs = expand(spec)
+    database = ResultsDB(f"sqlite:///{tmp_path / 'results.db'}")
+    database.register_sweep(spec, runs)
+    planned = [PlannedRun(id=r.id, config=r.config, seed=r.seed) for r in runs]
+    yield database, planned
+    database.close()
+
+
+def test_release_hands_a_run_back_without_counting_the_attempt(db):
+    database, planned = db
+    rid = planned[0].id
+    assert database.claim(rid, host="h", pid=1, device="cpu")
+    assert database.get_run(rid)["attempts"] == 1
+    assert not database.release(rid, attempt=2)  # not its attempt: nothing changes
+    assert database.release(rid, attempt=1, error="preempted; re-queued")
+    row = database.get_run(rid)
+    assert (row["status"], row["attempts"], row["host"]) == ("pending", 0, None)
+    assert database.claim(rid, host="h", pid=2, device="cpu")
+    assert database.get_run(rid)["attempts"] == 1  # the claim after a release is attempt 1 again
+    assert PREEMPT_SIGNAL == signal.SIGUSR2  # SLURM's and submitit's
+
+
+class StandInEngine:
+    """Plays each submitted task at the next live_tasks() call: `script` says what each
+    round's tasks do to the run they take (complete it, or die and hand it back)."""
+
+    name = "stand-in"
+
+    def __init__(self, database: ResultsDB, script: list[list[str]]):
+        self.db = database
+        self.script = script
+        self.rounds: list[list[str]] = []
+        self.pending: list[str] = []
+        self.stopped = False
+
+    def submit(self, commands):
+        ids = [c.argv[c.argv.index("--run-id") + 1] for c in commands]
+        self.rounds.append(ids)
+        self.pending = ids
+        return f"{len(ids)} task(s)"
+
+    def live_tasks(self) -> int:
+        if self.pending:
+            actions = self.script[len(self.rounds) - 1]
+            for rid, action in zip(self.pending, actions):
+                assert self.db.claim(rid, host="node", pid=1, device="cpu")
+                attempt = int(self.db.get_run(rid)["attempts"])
+                if action == "complete":
+                    self.db.finish(rid, "completed", attempt=attempt)
+                elif action == "die":  # what the agent records when its worker is killed
+                    self.db.finish(rid, "cancelled", attempt=attempt, error=f"worker was killed on attempt {attempt}; re-queued")
+                elif action == "cancel":
+                    self.db.finish(rid, "cancelled", attempt=attempt, error=CANCEL_NOTE)
+            self.pending = []
+        return 0
+
+    def stop(self):
+        self.stopped = True
+
+    def interrupt_message(self):
+        return ""
+
+    def close(self):
+        pass
+
+
+class Notes:
+    def __init__(self):
+        self.lines: list[str] = []
+
+    def note(self, m): self.lines.append(m)
+    def start(self, *a): pass
+    def launched(self, *a): pass
+    def exited(self, *a): pass
+    def refresh(self, *a): pass
+    def stop(self): pass
+
+
+def _drive(database, planned, engine, tmp_path):
+    from sweep.execution.remote import worker_commands
+
+    return drive(database, "cluster", planned, engine, Notes(),
+                 DriverSettings(stale_after_s=60, max_attempts=3, refresh_s=0.01),
+                 worker_commands(tmp_path, heartbeat_s=5))
+
+
+def test_driver_submits_one_task_per_unfinished_run_then_only_the_handed_back_ones(db, tmp_path):
+    database, planned = db
+    engine = StandInEngine(database, [["complete", "die", "complete", "complete"], ["complete"]])
+    outcome = _drive(database, planned, engine, tmp_path)
+    assert [len(r) for r in engine.rounds] == [4, 1]
+    assert engine.rounds[1] == [engine.rounds[0][1]]  # the run whose task died, and nothing else
+    assert set(outcome.statuses.values()) == {"completed"}
+    assert outcome.exit_code == 0
+
+
+def test_driver_gives_up_after_rounds_that_finish_nothing(db, tmp_path):
+    database, planned = db
+    engine = StandInEngine(database, [["complete", "complete", "complete", "die"], ["die"], ["die"], ["die"]])
+    outcome = _drive(database, planned, engine, tmp_path)
+    assert [len(r) for r in engine.rounds] == [4, 1, 1]  # two idle rounds, then it stops
+    assert outcome.exit_code == 1
+
+
+def test_driver_stops_its_tasks_when_the_sweep_is_cancelled(db, tmp_path):
+    database, planned = db
+    engine = StandInEngine(database, [["complete", "cancel", "complete", "complete"]])
+    outcome = _drive(database, planned, engine, tmp_path)
+    assert engine.stopped and outcome.interrupted
+    assert [len(r) for r in engine.rounds] == [4]  # a cancelled run waits for the next `sweep run`
+
+
+def test_driver_with_nothing_unfinished_submits_nothing(db, tmp_path):
+    database, planned = db
+    for r in planned:
+        database.claim(r.id, host="h", pid=1, device="cpu")
+        database.finish(r.id, "completed")
+    engine = StandInEngine(database, [])
+    outcome = _drive(database, planned, engine, tmp_path)
+    assert engine.rounds == [] and outcome.exit_code == 0
+
+
+def test_a_tasks_gpus_come_from_its_block_else_from_executor_gpus_per_run():
+    assert load_grid_text(_grid()).executor.slurm.gpus_per_run == 0  # a grid that never names GPUs
+    ex = load_grid_text(_grid("  gpus_per_run: 2\n")).executor
+    assert (ex.slurm.gpus_per_run, ex.ray.gpus_per_run) == (2, 2.0)
+    ex = load_grid_text(_grid("  gpus_per_run: 2\n  slurm: {gpus_per_run: 4}\n  ray: {gpus_per_run: 1}\n")).executor
+    assert (ex.slurm.gpus_per_run, ex.ray.gpus_per_run) == (4, 1.0)
