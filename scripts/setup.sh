@@ -41,6 +41,9 @@ if [ "$with_tests" = 1 ]; then
             echo "note: pdflatex with booktabs is missing; the LaTeX compile test will be skipped" >&2
         fi
     fi
+    # --- PostgreSQL (the database tests run against SQLite and PostgreSQL)
+    bash scripts/install_postgres.sh
+    # --- end PostgreSQL
 else
     python -m pip install -q -e .
 fi

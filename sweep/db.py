@@ -10,7 +10,10 @@ SQLite settings, and why: WAL (readers never block the writer), busy_timeout 30 
 waits for the lock instead of failing), and every write transaction starts with
 BEGIN IMMEDIATE: a deferred transaction that reads and then writes can be refused the write
 lock with "database is locked" at once, whatever the busy timeout; one that takes the lock
-first only waits. Timestamps are naive UTC.
+first only waits.
+
+Timestamps are naive UTC from the database server's clock (`server_now()`), and heartbeat ages
+are computed by the server: hosts whose clocks disagree still agree on which run is stale.
 """
 
 from __future__ import annotations
@@ -37,19 +40,19 @@ from sqlalchemy import (
     String,
     Text,
     case,
-    cast,
     create_engine,
     delete,
     event,
     func,
     insert,
-    literal,
     select,
     update,
 )
 from sqlalchemy.engine import Connection, Engine, make_url
+from sqlalchemy.ext.compiler import compiles
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
 from sqlalchemy.pool import StaticPool
+from sqlalchemy.sql.functions import FunctionElement
 
 from sweep.grid import canonical_json
 from sweep.states import CLAIMABLE, FINISH_STATUSES, RUN_STATUSES, RunStatus
@@ -68,6 +71,10 @@ MIGRATIONS_DIR = Path(__file__).resolve().parent / "migrations"
 VERSION_TABLE = "sgsweep_alembic_version"
 LEGACY_VERSION_TABLE = "alembic_version"  # where databases made before the rename hold ours
 _CHUNK = 500  # ids per IN (...) list, far below every backend's parameter limit
+# PostgreSQL advisory lock keys (transaction-scoped): migrations, and registrations, which
+# would otherwise take row locks in an order that can deadlock two overlapping ones.
+_MIGRATION_LOCK = 581970331
+_REGISTRATION_LOCK = 581970332
 
 
 # --------------------------------------------------------------------------------------------
@@ -123,6 +130,9 @@ class Run(Base):
     train_seconds: Mapped[float | None] = mapped_column(Float)
     error: Mapped[str | None] = mapped_column(Text)
     code_version: Mapped[str | None] = mapped_column(String(100))
+    # The heartbeat age past which the claim's holder counts as lost: the holder declares it
+    # with the claim, so a sweep with a shorter threshold never re-queues another's live run.
+    stale_after_s: Mapped[float | None] = mapped_column(Float)
 
 
 class Membership(Base):
@@ -169,7 +179,78 @@ class Preparation(Base):
 
 
 def utcnow() -> dt.datetime:
+    """This host's clock (naive UTC); the database's records use server_now() instead."""
     return dt.datetime.now(dt.timezone.utc).replace(tzinfo=None)
+
+
+class server_now(FunctionElement):  # noqa: N801 - used like a SQL function
+    """The database server's current time, naive UTC, as a SQL expression."""
+
+    type = DateTime()
+    inherit_cache = True
+
+
+@compiles(server_now)
+def _server_now_default(element: Any, compiler: Any, **kw: Any) -> str:
+    return "CURRENT_TIMESTAMP"
+
+
+@compiles(server_now, "sqlite")
+def _server_now_sqlite(element: Any, compiler: Any, **kw: Any) -> str:
+    return "strftime('%Y-%m-%d %H:%M:%f', 'now')"  # CURRENT_TIMESTAMP has whole seconds only
+
+
+@compiles(server_now, "postgresql")
+def _server_now_postgresql(element: Any, compiler: Any, **kw: Any) -> str:
+    # now() is a timestamptz; the columns are naive UTC whatever the session's time zone.
+    return "timezone('UTC', statement_timestamp())"
+
+
+class server_age_s(FunctionElement):  # noqa: N801 - used like a SQL function
+    """Seconds from a timestamp column to the server's current time, computed by the server."""
+
+    type = Float()
+    inherit_cache = True
+
+
+@compiles(server_age_s, "sqlite")
+def _age_s_sqlite(element: Any, compiler: Any, **kw: Any) -> str:
+    (arg,) = element.clauses
+    return f"((julianday('now') - julianday({compiler.process(arg, **kw)})) * 86400.0)"
+
+
+@compiles(server_age_s, "postgresql")
+def _age_s_postgresql(element: Any, compiler: Any, **kw: Any) -> str:
+    (arg,) = element.clauses
+    return f"EXTRACT(EPOCH FROM (timezone('UTC', statement_timestamp()) - {compiler.process(arg, **kw)}))"
+
+
+def redact_url(url: str) -> str:
+    """`url` with its password shown as *** (as errors and logs print it)."""
+    try:
+        return make_url(url).render_as_string(hide_password=True)
+    except Exception:  # not a URL at all: keep nothing that could be a secret after a colon
+        return url.split("@")[-1] if "@" in url else url
+
+
+def redact(text: str, url: str) -> str:
+    """`text` (a driver's error, a log line) with the password of `url` replaced by ***."""
+    try:
+        password = make_url(url).password
+    except Exception:
+        password = None
+    text = text.replace(url, redact_url(url))
+    if password:
+        text = text.replace(str(password), "***")
+    return text
+
+
+def describe_db_error(exc: BaseException, url: str) -> str:
+    """One line for a database error: what failed, at which (redacted) URL, why."""
+    orig = getattr(exc, "orig", None)
+    detail = str(orig if orig is not None else exc).strip()
+    first = detail.splitlines()[0].strip() if detail else type(exc).__name__
+    return redact(f"results database {redact_url(url)}: {type(orig or exc).__name__}: {first}", url)
 
 
 def split_metric_key(key: str) -> tuple[str, str]:
@@ -226,10 +307,37 @@ def _insert_new_runs(conn: Connection, runs: Sequence["RunSpec"], now: dt.dateti
         {"id": r.id, "config_json": canonical_json(r.config), "seed": r.seed, "target": r.target,
          "lambda_sg": r.lambda_sg, "lambda_temp": r.lambda_temp, "status": RunStatus.PENDING.value,
          "attempts": 0, "created_at": now}
-        for r in by_id.values() if r.id not in known
+        for rid, r in sorted(by_id.items()) if rid not in known
     ]
     if new_rows:
         _insert_ignoring_existing(conn, Run, new_rows)
+
+
+def _insert_memberships(conn: Connection, sweep: str, runs: Sequence[tuple["RunSpec", Sequence[Any]]]) -> None:
+    rows = sorted(
+        ({"sweep": sweep, "table_name": m.table, "row_label": m.row_label, "run_id": r.id,
+          "row_index": m.row_index, "row_group": m.group} for r, ms in runs for m in ms),
+        key=lambda m: (m["table_name"], m["row_label"], m["run_id"]))
+    if rows:
+        _insert_ignoring_existing(conn, Membership, rows)
+
+
+def _upsert_sweep(conn: Connection, name: str, now: dt.datetime, values: dict[str, Any],
+                  insert_only: Mapping[str, Any] | None = None) -> None:
+    """Update the sweep's row, or insert it (with `insert_only` too) when it is missing. The
+    insert skips an existing row, so two first registrations of one sweep both succeed."""
+    values = {**values, "updated_at": now}
+    if conn.execute(update(Sweep).where(Sweep.name == name).values(**values)).rowcount:
+        return
+    _insert_ignoring_existing(conn, Sweep, [{"name": name, "created_at": now, **(insert_only or {}), **values}])
+    # Lost a race to another first registration: ours is the newer grid, as if it came second.
+    conn.execute(update(Sweep).where(Sweep.name == name).values(**values))
+
+
+def _registration_lock(conn: Connection) -> None:
+    """Serialise registrations on PostgreSQL (SQLite's BEGIN IMMEDIATE already does)."""
+    if conn.dialect.name == "postgresql":
+        conn.execute(select(func.pg_advisory_xact_lock(_REGISTRATION_LOCK)))
 
 
 def _insert_ignoring_existing(conn: Connection, model: type[Base], rows: list[dict[str, Any]]) -> None:
@@ -394,7 +502,7 @@ class ResultsDB:
         try:
             with self._write() as conn:
                 if conn.dialect.name == "postgresql":
-                    conn.exec_driver_sql("SELECT pg_advisory_xact_lock(581970331)")
+                    conn.execute(select(func.pg_advisory_xact_lock(_MIGRATION_LOCK)))
                 _adopt_legacy_version(conn)
                 command.upgrade(alembic_config(conn), "head")
         finally:
@@ -411,30 +519,21 @@ class ResultsDB:
 
     def register_sweep(self, spec: "SweepSpec", runs: Sequence["RunSpec"]) -> None:
         """Upsert the sweep, insert its runs that do not exist (existing runs keep their state
-        and results) and replace the memberships of the grid's tables with `runs`' memberships."""
-        now = utcnow()
+        and results) and replace the memberships of the grid's tables with `runs`' memberships.
+        Any number of processes may register at once: each insert skips rows that exist."""
         spec_json = json.dumps(spec.to_dict(), sort_keys=True, allow_nan=False)
         with self._write() as conn:
-            existing = conn.execute(select(Sweep.name).where(Sweep.name == spec.name)).first()
-            values = {"grid_path": str(spec.path) if spec.path is not None else None,
-                      "grid_sha256": spec.sha256 or None, "spec_json": spec_json, "updated_at": now}
-            if existing:
-                conn.execute(update(Sweep).where(Sweep.name == spec.name).values(**values))
-            else:
-                conn.execute(insert(Sweep).values(name=spec.name, created_at=now, **values))
-
+            _registration_lock(conn)
+            now = conn.execute(select(server_now())).scalar_one()
+            _upsert_sweep(conn, spec.name, now, {
+                "grid_path": str(spec.path) if spec.path is not None else None,
+                "grid_sha256": spec.sha256 or None, "spec_json": spec_json})
             _insert_new_runs(conn, runs, now)
             # Only the grid's own tables are replaced: tables that another command adds to the
             # sweep (the search's confirmation of its best settings) belong to that command.
             conn.execute(delete(Membership).where(Membership.sweep == spec.name,
                                                   Membership.table_name.in_([t.name for t in spec.tables])))
-            members = [
-                {"sweep": spec.name, "table_name": m.table, "row_label": m.row_label, "run_id": r.id,
-                 "row_index": m.row_index, "row_group": m.group}
-                for r in runs for m in r.memberships
-            ]
-            if members:
-                _insert_ignoring_existing(conn, Membership, members)
+            _insert_memberships(conn, spec.name, [(r, r.memberships) for r in runs])
 
     def add_runs(self, sweep: str, runs: Sequence[tuple["RunSpec", Sequence[Any]]], *,
                  sweep_spec: Mapping[str, Any] | None = None, replace_table: str | None = None) -> None:
@@ -442,41 +541,37 @@ class ResultsDB:
         transaction; unlike register_sweep this only adds (a search's trials join its sweep a
         batch at a time). With `replace_table`, that table's memberships are replaced first.
         `sweep_spec`: the sweep's row is created (or its spec updated) from it."""
-        now = utcnow()
         with self._write() as conn:
+            _registration_lock(conn)
+            now = conn.execute(select(server_now())).scalar_one()
             if sweep_spec is not None:
-                spec_json = json.dumps(sweep_spec, sort_keys=True, allow_nan=False)
-                if conn.execute(select(Sweep.name).where(Sweep.name == sweep)).first():
-                    conn.execute(update(Sweep).where(Sweep.name == sweep).values(spec_json=spec_json, updated_at=now))
-                else:
-                    _insert_ignoring_existing(conn, Sweep, [{"name": sweep, "grid_path": None, "grid_sha256": None,
-                                                              "spec_json": spec_json, "created_at": now,
-                                                              "updated_at": now}])
+                _upsert_sweep(conn, sweep, now, {"spec_json": json.dumps(sweep_spec, sort_keys=True, allow_nan=False)},
+                              insert_only={"grid_path": None, "grid_sha256": None})
             _insert_new_runs(conn, [r for r, _ in runs], now)
             if replace_table is not None:
                 conn.execute(delete(Membership).where(Membership.sweep == sweep, Membership.table_name == replace_table))
-            members = [{"sweep": sweep, "table_name": m.table, "row_label": m.row_label, "run_id": r.id,
-                        "row_index": m.row_index, "row_group": m.group} for r, ms in runs for m in ms]
-            if members:
-                _insert_ignoring_existing(conn, Membership, members)
+            _insert_memberships(conn, sweep, runs)
 
     # --- state changes: each one UPDATE ... WHERE status IN (...)
 
-    def claim(self, run_id: str, *, host: str, pid: int, device: str) -> bool:
-        """pending|cancelled -> running, attempts + 1; True only for the one caller that won."""
-        now = utcnow()
+    def claim(self, run_id: str, *, host: str, pid: int, device: str, stale_after_s: float | None = None) -> bool:
+        """pending|cancelled -> running, attempts + 1; True only for the one caller that won.
+        `stale_after_s`: the heartbeat age past which this holder counts as lost (see requeue_stale)."""
+        now = server_now()
         stmt = (
             update(Run)
             .where(Run.id == run_id, Run.status.in_(CLAIMABLE))
             .values(status=RunStatus.RUNNING.value, attempts=Run.attempts + 1, host=host, pid=pid,
                     device=device, started_at=now, heartbeat_at=now, finished_at=None, error=None,
-                    progress_json=None, code_version=self.code_version)
+                    progress_json=None, code_version=self.code_version,
+                    stale_after_s=float(stale_after_s) if stale_after_s is not None else None)
         )
         with self._write() as conn:
             return conn.execute(stmt).rowcount == 1
 
-    def claim_next(self, sweep: str, *, host: str, pid: int, device: str) -> str | None:
-        """Claim the sweep's first claimable run (seed-major, then row order); None when none is left."""
+    def claimable(self, sweep: str, *, limit: int | None = None, exclude: Iterable[str] = ()) -> list[str]:
+        """The sweep's claimable runs in the order they are trained: seed-major, then the first
+        table row that uses them. `exclude`: ids the caller does not want (it holds them)."""
         q = (
             select(Run.id)
             .join(Membership, Membership.run_id == Run.id)
@@ -484,13 +579,20 @@ class ResultsDB:
             .group_by(Run.id, Run.seed)
             .order_by(Run.seed, func.min(Membership.row_index), Run.id)
         )
+        skip = set(exclude)
+        with self._read() as conn:
+            ids = [rid for rid in conn.execute(q).scalars() if rid not in skip]
+        return ids[:limit] if limit is not None else ids
+
+    def claim_next(self, sweep: str, *, host: str, pid: int, device: str,
+                   stale_after_s: float | None = None) -> str | None:
+        """Claim the sweep's first claimable run (seed-major, then row order); None when none is left."""
         while True:
-            with self._read() as conn:
-                candidates = list(conn.execute(q.limit(64)).scalars())
+            candidates = self.claimable(sweep, limit=64)
             if not candidates:
                 return None
             for rid in candidates:
-                if self.claim(rid, host=host, pid=pid, device=device):
+                if self.claim(rid, host=host, pid=pid, device=device, stale_after_s=stale_after_s):
                     return rid
 
     def heartbeat(self, run_id: str, *, pid: int, progress: Mapping[str, Any] | None = None,
@@ -501,7 +603,7 @@ class ResultsDB:
         cond = [Run.id == run_id, Run.status == RunStatus.RUNNING.value]
         if attempt is not None:
             cond.append(Run.attempts == attempt)
-        values: dict[str, Any] = {"heartbeat_at": utcnow(), "pid": pid}
+        values: dict[str, Any] = {"heartbeat_at": server_now(), "pid": pid}
         if progress is not None:
             values["progress_json"] = json.dumps(dict(progress), sort_keys=True, default=str)
         with self._write() as conn:
@@ -516,7 +618,7 @@ class ResultsDB:
         cond = [Run.id == run_id, Run.status == RunStatus.RUNNING.value]
         if attempt is not None:
             cond.append(Run.attempts == attempt)
-        now = utcnow()
+        now = server_now()
         values: dict[str, Any] = {"status": str(status), "finished_at": now, "heartbeat_at": now, "error": error}
         if train_seconds is not None:
             values["train_seconds"] = float(train_seconds)
@@ -533,41 +635,68 @@ class ResultsDB:
         with self._write() as conn:
             return conn.execute(update(Run).where(*cond).values(**values)).rowcount == 1
 
-    def stale_runs(self, *, stale_after_s: float) -> list[str]:
-        """Running runs whose last heartbeat is older than `stale_after_s` (nothing changes)."""
+    def server_time(self) -> dt.datetime:
+        """The database server's current time (naive UTC): the clock every record is on."""
         with self._read() as conn:
-            return list(conn.execute(select(Run.id).where(*self._stale(stale_after_s)).order_by(Run.id)).scalars())
+            return conn.execute(select(server_now())).scalar_one()
 
     @staticmethod
-    def _stale(stale_after_s: float) -> list[Any]:
-        cutoff = utcnow() - dt.timedelta(seconds=float(stale_after_s))
+    def _stale(stale_after_s: float, sweep: str | None = None) -> list[Any]:
+        """Running runs whose last sign of life is older than their holder's declared
+        threshold (`stale_after_s` for claims that declared none), by the server's clock."""
         last = func.coalesce(Run.heartbeat_at, Run.started_at, Run.created_at)
-        return [Run.status == RunStatus.RUNNING.value, last < cutoff]
+        cond = [Run.status == RunStatus.RUNNING.value,
+                server_age_s(last) > func.coalesce(Run.stale_after_s, float(stale_after_s))]
+        if sweep is not None:
+            cond.append(Run.id.in_(select(Membership.run_id).where(Membership.sweep == sweep)))
+        return cond
 
-    def requeue_stale(self, *, stale_after_s: float, max_attempts: int) -> list[str]:
-        """Running runs without a heartbeat for `stale_after_s`: back to pending while
+    def stale_runs(self, *, stale_after_s: float, sweep: str | None = None) -> list[str]:
+        """Running runs (of `sweep`, else all) that requeue_stale would change (nothing changes)."""
+        with self._read() as conn:
+            return list(conn.execute(select(Run.id).where(*self._stale(stale_after_s, sweep)).order_by(Run.id)).scalars())
+
+    def requeue_stale(self, *, stale_after_s: float, max_attempts: int, sweep: str | None = None) -> list[str]:
+        """Running runs of `sweep` (else of every sweep) without a heartbeat for their holder's
+        stale_after_s (this one for claims that declared none): back to pending while
         attempts < max_attempts, else failed ("stale: worker lost after N attempts").
         Returns the ids that changed, re-queued first."""
         if not stale_after_s > 0:
             raise ValueError("stale_after_s must be > 0")
-        stale = self._stale(stale_after_s)
+        stale = self._stale(stale_after_s, sweep)
         with self._write() as conn:
-            again = list(conn.execute(
-                select(Run.id).where(*stale, Run.attempts < max_attempts).order_by(Run.id)).scalars())
-            lost = list(conn.execute(
-                select(Run.id).where(*stale, Run.attempts >= max_attempts).order_by(Run.id)).scalars())
-            note = (literal(f"stale: no heartbeat for over {stale_after_s:g} s from ")
-                    + func.coalesce(Run.host, "?") + literal(" pid ")
-                    + func.coalesce(cast(Run.pid, String), "?") + literal("; re-queued"))
-            for chunk in _chunks(again):
-                conn.execute(update(Run).where(Run.id.in_(chunk), *stale).values(
-                    status=RunStatus.PENDING.value, host=None, pid=None, heartbeat_at=None, error=note))
-            now = utcnow()
-            for chunk in _chunks(lost):
-                conn.execute(update(Run).where(Run.id.in_(chunk), *stale).values(
-                    status=RunStatus.FAILED.value, finished_at=now,
-                    error=literal("stale: worker lost after ") + cast(Run.attempts, String) + literal(" attempts")))
+            rows = conn.execute(select(Run.id, Run.attempts, Run.host, Run.pid, Run.stale_after_s)
+                                .where(*stale).order_by(Run.id)).all()
+            again, lost = [], []
+            for rid, attempts, host, pid, declared in rows:
+                limit = declared if declared is not None else stale_after_s
+                if attempts < max_attempts:
+                    values = {"status": RunStatus.PENDING.value, "host": None, "pid": None, "heartbeat_at": None,
+                              "error": f"stale: no heartbeat for over {limit:g} s from {host or '?'} "
+                                       f"pid {pid if pid is not None else '?'}; re-queued"}
+                    out = again
+                else:
+                    values = {"status": RunStatus.FAILED.value, "finished_at": server_now(),
+                              "error": f"stale: worker lost after {attempts} attempts"}
+                    out = lost
+                # Conditional on the same attempt still being stale: a beat that landed since wins.
+                if conn.execute(update(Run).where(Run.id == rid, Run.attempts == attempts, *stale)
+                                .values(**values)).rowcount:
+                    out.append(rid)
         return again + lost
+
+    def devices_in_use(self, host: str, *, stale_after_s: float, exclude: Iterable[str] = ()) -> list[str]:
+        """The devices that live runs on `host` hold (one entry per run), the runs in `exclude`
+        left out: orphans of a killed `sweep run`, or another sweep's workers on this machine.
+        A run whose heartbeat is older than its holder's threshold (`stale_after_s` where it
+        declared none) holds nothing."""
+        skip = set(exclude)
+        last = func.coalesce(Run.heartbeat_at, Run.started_at, Run.created_at)
+        q = select(Run.id, Run.device).where(
+            Run.status == RunStatus.RUNNING.value, Run.host == host,
+            server_age_s(last) <= func.coalesce(Run.stale_after_s, float(stale_after_s)))
+        with self._read() as conn:
+            return [dev for rid, dev in conn.execute(q) if rid not in skip and dev]
 
     def reset(self, run_ids: Iterable[str], *, from_statuses: Iterable[str], clear_metrics: bool = False) -> int:
         """Runs in `from_statuses` -> pending with attempts 0 and no error (--retry-failed,

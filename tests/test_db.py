@@ -56,16 +56,16 @@ def _url(tmp_path: Path, name: str = "results.db") -> str:
     return f"sqlite:///{tmp_path / name}"
 
 
-def _registered(tmp_path: Path, grid: str = GRID, n_runs: int | None = None):
+def _registered(url: str, grid: str = GRID):
     spec = load_grid_text(grid)
     runs = expand(spec)
-    db = ResultsDB(_url(tmp_path))
+    db = ResultsDB(url)
     db.register_sweep(spec, runs)
     return db, spec, runs
 
 
 def _set_heartbeat(db: ResultsDB, run_id: str, age_s: float) -> None:
-    ts = dt.datetime.now(dt.timezone.utc).replace(tzinfo=None) - dt.timedelta(seconds=age_s)
+    ts = db.server_time() - dt.timedelta(seconds=age_s)
     with db.engine.begin() as conn:
         conn.execute(update(Run).where(Run.id == run_id).values(heartbeat_at=ts))
 
@@ -93,18 +93,41 @@ tables:
 # --------------------------------------------------------------------------------------------
 
 
-def test_the_migrations_create_exactly_the_models(tmp_path: Path) -> None:
-    url = _url(tmp_path, "empty.db")
-    db = ResultsDB(url)
-    head = ScriptDirectory.from_config(alembic_config()).get_current_head()
-    assert db.current_revision() == head
-    engine = create_engine(url)
+def _head() -> str:
+    return ScriptDirectory.from_config(alembic_config()).get_current_head()
+
+
+def test_migrations_create_exactly_the_models(db_url: str) -> None:
+    db = ResultsDB(db_url)
+    assert db.current_revision() == _head()
+    engine = create_engine(db_url)
     with engine.connect() as conn:
         diff = compare_metadata(MigrationContext.configure(conn, opts={"compare_type": True, "version_table": VERSION_TABLE}), Base.metadata)
         assert diff == []
         assert set(inspect(conn).get_table_names()) == {"sweeps", "runs", "memberships", "metrics", "preparation",
                                                         VERSION_TABLE}
     engine.dispose()
+    db.close()
+
+
+def test_upgrading_a_database_of_the_first_schema_keeps_its_runs(db_url: str) -> None:
+    from alembic import command
+
+    engine = create_engine(db_url)
+    with engine.begin() as conn:
+        command.upgrade(alembic_config(conn), "0001")
+        conn.exec_driver_sql(
+            "INSERT INTO runs (id, config_json, seed, target, lambda_sg, lambda_temp, status, attempts, created_at) "
+            "VALUES ('00000000000000aa', '{}', 0, 'none', 0.0, 0.0, 'completed', 1, '2026-01-01 00:00:00')")
+    engine.dispose()
+    db = ResultsDB(db_url)
+    assert db.current_revision() == _head()
+    row = db.get_run("00000000000000aa")
+    assert row["status"] == "completed" and row["stale_after_s"] is None
+    with db.engine.begin() as conn:
+        command.downgrade(alembic_config(conn), "0001")
+        assert "stale_after_s" not in {c["name"] for c in inspect(conn).get_columns("runs")}
+    db.close()
 
 
 def test_migrations_ship_as_package_files() -> None:
@@ -135,13 +158,12 @@ def test_in_memory_database_works() -> None:
     assert len(db.runs()) == 6
 
 
-def test_alembic_command_line_with_the_shipped_ini(tmp_path: Path) -> None:
-    env = {**os.environ, "SGSWEEP_DB": _url(tmp_path, "cli.db")}
+def test_alembic_command_line_with_the_shipped_ini(db_url: str, tmp_path: Path) -> None:
+    env = {**os.environ, "SGSWEEP_DB": db_url}
     out = subprocess.run([sys.executable, "-m", "alembic", "-c", str(ROOT / "sweep" / "alembic.ini"), "upgrade", "head"],
                          cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
-    head = ScriptDirectory.from_config(alembic_config()).get_current_head()
-    assert ResultsDB(_url(tmp_path, "cli.db"), migrate=False).current_revision() == head
+    assert ResultsDB(db_url, migrate=False).current_revision() == _head()
 
 
 def _open_at_barrier(url: str, barrier) -> str | None:
@@ -152,15 +174,14 @@ def _open_at_barrier(url: str, barrier) -> str | None:
     return rev
 
 
-def test_concurrent_openers_migrate_a_new_database_once(tmp_path: Path) -> None:
-    url = _url(tmp_path, "race.db")
+def test_concurrent_openers_migrate_a_new_database_once(db_url: str) -> None:
     n = 4
     with FORK.Manager() as manager:
         barrier = manager.Barrier(n)
         with FORK.Pool(n) as pool:
-            revs = pool.starmap(_open_at_barrier, [(url, barrier)] * n)
-    assert revs == [ScriptDirectory.from_config(alembic_config()).get_current_head()] * n
-    engine = create_engine(url)
+            revs = pool.starmap(_open_at_barrier, [(db_url, barrier)] * n)
+    assert revs == [_head()] * n
+    engine = create_engine(db_url)
     with engine.connect() as conn:
         assert compare_metadata(MigrationContext.configure(conn, opts={"version_table": VERSION_TABLE}),
                                 Base.metadata) == []
@@ -173,8 +194,8 @@ def test_concurrent_openers_migrate_a_new_database_once(tmp_path: Path) -> None:
 # --------------------------------------------------------------------------------------------
 
 
-def test_register_is_idempotent_and_keeps_run_state(tmp_path: Path) -> None:
-    db, spec, runs = _registered(tmp_path)
+def test_register_is_idempotent_and_keeps_run_state(db_url: str) -> None:
+    db, spec, runs = _registered(db_url)
     assert len(runs) == 6  # (LAW = sg=0.0, SG = sg=0.1, sg=0.5) x 2 seeds
     df = db.runs(spec.name)
     assert len(df) == 6 and set(df["status"]) == {"pending"}
@@ -194,8 +215,8 @@ def test_register_is_idempotent_and_keeps_run_state(tmp_path: Path) -> None:
     assert list(sw["name"]) == ["dbtest"] and json.loads(sw["spec_json"][0])["baseline"] == "LAW"
 
 
-def test_a_second_sweep_shares_runs_and_a_changed_grid_replaces_memberships(tmp_path: Path) -> None:
-    db, spec, runs = _registered(tmp_path)
+def test_a_second_sweep_shares_runs_and_a_changed_grid_replaces_memberships(db_url: str) -> None:
+    db, spec, runs = _registered(db_url)
     other = load_grid_text(GRID.replace("name: dbtest", "name: other").replace("[0.0, 0.1, 0.5]", "[0.1]"))
     other_runs = expand(other)
     db.register_sweep(other, other_runs)
@@ -209,9 +230,9 @@ def test_a_second_sweep_shares_runs_and_a_changed_grid_replaces_memberships(tmp_
     assert len(db.runs()) == 6
 
 
-def test_registering_the_grid_again_keeps_tables_added_by_other_commands(tmp_path: Path) -> None:
+def test_registering_the_grid_again_keeps_tables_added_by_other_commands(db_url: str) -> None:
     from sweep.grid import Membership as RowMembership
-    db, spec, runs = _registered(tmp_path)
+    db, spec, runs = _registered(db_url)
     db.add_runs(spec.name, [(runs[0], [RowMembership("search_confirm", "best 1", 0, None)])])
     db.register_sweep(spec, runs)
     m = db.memberships(spec.name)
@@ -219,8 +240,8 @@ def test_registering_the_grid_again_keeps_tables_added_by_other_commands(tmp_pat
     assert len(m) == 10 + 1
 
 
-def test_register_refuses_a_run_id_with_another_configuration(tmp_path: Path) -> None:
-    db, spec, runs = _registered(tmp_path)
+def test_register_refuses_a_run_id_with_another_configuration(db_url: str) -> None:
+    db, spec, runs = _registered(db_url)
     with db.engine.begin() as conn:
         conn.execute(update(Run).where(Run.id == runs[0].id).values(config_json="{}"))
     with pytest.raises(RuntimeError, match="different configuration"):
@@ -232,8 +253,8 @@ def test_register_refuses_a_run_id_with_another_configuration(tmp_path: Path) ->
 # --------------------------------------------------------------------------------------------
 
 
-def test_claim_moves_pending_or_cancelled_to_running_once(tmp_path: Path) -> None:
-    db, _, runs = _registered(tmp_path)
+def test_claim_moves_pending_or_cancelled_to_running_once(db_url: str) -> None:
+    db, _, runs = _registered(db_url)
     rid = runs[0].id
     assert db.claim(rid, host="a", pid=11, device="cuda:0")
     r = db.get_run(rid)
@@ -251,8 +272,8 @@ def test_claim_moves_pending_or_cancelled_to_running_once(tmp_path: Path) -> Non
     assert not db.claim("0000000000000000", host="c", pid=13, device="cpu")
 
 
-def test_finish_only_from_running(tmp_path: Path) -> None:
-    db, _, runs = _registered(tmp_path)
+def test_finish_only_from_running(db_url: str) -> None:
+    db, _, runs = _registered(db_url)
     rid = runs[0].id
     assert not db.finish(rid, "completed")
     assert db.get_run(rid)["status"] == "pending"
@@ -269,8 +290,8 @@ def test_finish_only_from_running(tmp_path: Path) -> None:
     assert db.get_run(rid)["status"] == "diverged"
 
 
-def test_heartbeat_records_progress_while_running(tmp_path: Path) -> None:
-    db, _, runs = _registered(tmp_path)
+def test_heartbeat_records_progress_while_running(db_url: str) -> None:
+    db, _, runs = _registered(db_url)
     rid = runs[0].id
     assert not db.heartbeat(rid, pid=5, progress={"epoch": 1})
     db.claim(rid, host="h", pid=1, device="cpu")
@@ -284,8 +305,8 @@ def test_heartbeat_records_progress_while_running(tmp_path: Path) -> None:
     assert db.heartbeat(rid, pid=5, progress={}, attempt=1)
 
 
-def test_requeue_stale_returns_lost_runs_to_pending_then_fails_them(tmp_path: Path) -> None:
-    db, _, runs = _registered(tmp_path)
+def test_requeue_stale_returns_lost_runs_to_pending_then_fails_them(db_url: str) -> None:
+    db, _, runs = _registered(db_url)
     fresh, stale = runs[0].id, runs[1].id
     for rid in (fresh, stale):
         db.claim(rid, host="h", pid=1, device="cpu")
@@ -309,8 +330,8 @@ def test_requeue_stale_returns_lost_runs_to_pending_then_fails_them(tmp_path: Pa
     assert not db.finish(stale, "completed", attempt=2)
 
 
-def test_reset_for_retry(tmp_path: Path) -> None:
-    db, _, runs = _registered(tmp_path)
+def test_reset_for_retry(db_url: str) -> None:
+    db, _, runs = _registered(db_url)
     a, b, c, d = (r.id for r in runs[:4])
     for rid, end in ((a, "failed"), (b, "diverged"), (c, "completed")):
         db.claim(rid, host="h", pid=1, device="cpu")
@@ -329,8 +350,8 @@ def test_reset_for_retry(tmp_path: Path) -> None:
         db.reset([d], from_statuses=["bogus"])
 
 
-def test_claim_next_follows_seed_then_row_order(tmp_path: Path) -> None:
-    db, spec, runs = _registered(tmp_path)
+def test_claim_next_follows_seed_then_row_order(db_url: str) -> None:
+    db, spec, runs = _registered(db_url)
     got = []
     while (rid := db.claim_next(spec.name, host="h", pid=1, device="cpu")) is not None:
         got.append(rid)
@@ -359,8 +380,8 @@ def test_split_metric_key() -> None:
     assert split_metric_key("_avg") == ("_avg", "")
 
 
-def test_record_evaluation_upserts(tmp_path: Path) -> None:
-    db, _, runs = _registered(tmp_path)
+def test_record_evaluation_upserts(db_url: str) -> None:
+    db, _, runs = _registered(db_url)
     rid = runs[0].id
     db.claim(rid, host="h", pid=1, device="cpu")
     keys = ["l2_1s", "l2_2s", "l2_3s", "l2_avg", "collision_1s", "collision_2s", "collision_3s", "collision_avg"]
@@ -380,8 +401,8 @@ def test_record_evaluation_upserts(tmp_path: Path) -> None:
     assert len(db.metrics([])) == 0
 
 
-def test_pandas_reads_every_table(tmp_path: Path) -> None:
-    db, _, runs = _registered(tmp_path)
+def test_pandas_reads_every_table(db_url: str) -> None:
+    db, _, runs = _registered(db_url)
     db.claim(runs[0].id, host="h", pid=1, device="cpu")
     db.record_evaluation(runs[0].id, "val", 0, {"l2_avg": 0.7})
     for name, n in (("sweeps", 1), ("runs", 6), ("memberships", 10), ("metrics", 1)):
@@ -391,7 +412,7 @@ def test_pandas_reads_every_table(tmp_path: Path) -> None:
     assert pd.api.types.is_datetime64_any_dtype(runs_df["created_at"])
     assert {"id", "config_json", "seed", "target", "lambda_sg", "lambda_temp", "status", "attempts", "host",
             "pid", "device", "heartbeat_at", "progress_json", "created_at", "started_at", "finished_at",
-            "train_seconds", "error", "code_version"} == set(runs_df.columns)
+            "train_seconds", "error", "code_version", "stale_after_s"} == set(runs_df.columns)
     metrics_df = pd.read_sql_table("metrics", db.engine)
     assert set(metrics_df.columns) == {"run_id", "split", "epoch", "name", "horizon", "value"}
 
@@ -408,8 +429,8 @@ def test_code_version_names_the_package_and_commit(tmp_path: Path) -> None:
 # --------------------------------------------------------------------------------------------
 
 
-def test_threads_racing_for_one_run_one_wins(tmp_path: Path) -> None:
-    db, _, runs = _registered(tmp_path)
+def test_threads_racing_for_one_run_one_wins(db_url: str) -> None:
+    db, _, runs = _registered(db_url)
     rid = runs[0].id
     n = 12
     barrier = threading.Barrier(n)
@@ -443,8 +464,8 @@ def _claim_all(url: str, ids: list[str], barrier, seed: int) -> list[str]:
     return won
 
 
-def test_processes_racing_for_runs_each_run_is_claimed_once(tmp_path: Path) -> None:
-    db, _, runs = _registered(tmp_path, _many_runs_grid(15))
+def test_processes_racing_for_runs_each_run_is_claimed_once(db_url: str) -> None:
+    db, _, runs = _registered(db_url, _many_runs_grid(15))
     ids = [r.id for r in runs]
     n = 4
     with FORK.Manager() as manager:
@@ -479,8 +500,8 @@ def _hammer(url: str, ids: list[str], seed: int, iterations: int) -> dict[str, i
     return wins
 
 
-def test_four_processes_hammering_never_lock_and_keep_the_database_sound(tmp_path: Path) -> None:
-    db, _, runs = _registered(tmp_path, _many_runs_grid(11))
+def test_four_processes_hammering_never_lock_and_keep_the_database_sound(db_url: str) -> None:
+    db, _, runs = _registered(db_url, _many_runs_grid(11))
     ids = [r.id for r in runs]
     with FORK.Pool(4) as pool:
         results = pool.starmap(_hammer, [(db.url, ids, s, 60) for s in range(4)])
@@ -493,7 +514,8 @@ def test_four_processes_hammering_never_lock_and_keep_the_database_sound(tmp_pat
     assert sum(total.values()) > 0
     assert {rid: attempts[rid] for rid in ids if attempts[rid]} == total
     with db.engine.connect() as conn:
-        assert conn.exec_driver_sql("PRAGMA integrity_check").scalar() == "ok"
+        if conn.dialect.name == "sqlite":
+            assert conn.exec_driver_sql("PRAGMA integrity_check").scalar() == "ok"
         assert conn.execute(text("SELECT count(*) FROM metrics GROUP BY run_id, split, epoch, name, horizon "
                                  "HAVING count(*) > 1")).first() is None
     assert set(db.runs()["status"]) <= {"pending", "running", "completed", "cancelled"}
@@ -520,3 +542,161 @@ def test_the_pandas_example_in_docs_schema_runs(tmp_path: Path, monkeypatch: pyt
     exec(compile(code, "docs/schema.md", "exec"), {})
     out = capsys.readouterr().out
     assert "sg=0.50 temp=0.50" in out and "temporal" in out
+
+
+# --------------------------------------------------------------------------------------------
+# Many hosts on one database
+# --------------------------------------------------------------------------------------------
+
+
+def _register_at_barrier(url: str, grid: str, barrier) -> str:
+    spec = load_grid_text(grid)
+    runs = expand(spec)
+    db = ResultsDB(url)
+    barrier.wait()
+    try:
+        db.register_sweep(spec, runs)
+        return "ok"
+    except Exception as exc:  # reported, so that the test names what went wrong
+        return f"{type(exc).__name__}: {exc}"
+    finally:
+        db.close()
+
+
+def test_first_registrations_of_one_sweep_at_once_all_succeed(db_url: str) -> None:
+    ResultsDB(db_url).close()  # migrated: the race under test is the registration's
+    n = 4
+    with FORK.Manager() as manager:
+        barrier = manager.Barrier(n)
+        with FORK.Pool(n) as pool:
+            results = pool.starmap(_register_at_barrier, [(db_url, GRID, barrier)] * n)
+    assert results == ["ok"] * n
+    db = ResultsDB(db_url)
+    assert list(db.sweeps()["name"]) == ["dbtest"]
+    assert len(db.runs("dbtest")) == 6 and len(db.memberships("dbtest")) == 10
+
+
+class _Skewed:
+    """A stand-in for the datetime module whose clock is `offset_s` off."""
+
+    def __init__(self, offset_s: float) -> None:
+        offset = dt.timedelta(seconds=offset_s)
+
+        class datetime(dt.datetime):
+            @classmethod
+            def now(cls, tz=None):
+                return dt.datetime.now(tz) + offset
+
+            @classmethod
+            def utcnow(cls):
+                return dt.datetime.utcnow() + offset
+
+        self.datetime = datetime
+        self.timedelta = dt.timedelta
+        self.timezone = dt.timezone
+
+
+def _host_clock(monkeypatch: pytest.MonkeyPatch, offset_s: float) -> None:
+    import sweep.db as dbmod
+
+    skewed = _Skewed(offset_s)
+    monkeypatch.setattr(dbmod, "dt", skewed)
+    monkeypatch.setattr(dbmod, "utcnow", lambda: skewed.datetime.now(dt.timezone.utc).replace(tzinfo=None))
+
+
+def test_hosts_whose_clocks_are_ten_minutes_off_requeue_nothing(db_url: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    db, spec, runs = _registered(db_url)
+    slow, fast = runs[0].id, runs[1].id
+    _host_clock(monkeypatch, -600)  # a host 10 minutes behind claims and beats
+    assert db.claim(slow, host="behind", pid=1, device="cpu")
+    assert db.heartbeat(slow, pid=1, progress={"step": 1})
+    _host_clock(monkeypatch, +600)  # one 10 minutes ahead claims, beats, and checks for stale runs
+    assert db.claim(fast, host="ahead", pid=2, device="cpu")
+    assert db.heartbeat(fast, pid=2, progress={"step": 1})
+    assert db.requeue_stale(stale_after_s=60, max_attempts=3) == []
+    _host_clock(monkeypatch, -600)
+    assert db.requeue_stale(stale_after_s=60, max_attempts=3, sweep=spec.name) == []
+    assert db.statuses([slow, fast]) == {slow: "running", fast: "running"}
+    # The clock that counts is the server's: the same runs, silent for 2 minutes, are stale.
+    _set_heartbeat(db, slow, 120)
+    assert db.requeue_stale(stale_after_s=60, max_attempts=3) == [slow]
+
+
+def test_requeue_stale_is_limited_to_the_sweep(db_url: str) -> None:
+    db, spec, runs = _registered(db_url)
+    other = load_grid_text("name: other\nseeds: [7]\nbaseline: LAW\ntables:\n  t:\n    include:\n"
+                           "      - {label: LAW, target: none}\n")
+    other_runs = expand(other)
+    db.register_sweep(other, other_runs)
+    mine, theirs = runs[0].id, other_runs[0].id
+    for rid in (mine, theirs):
+        assert db.claim(rid, host="h", pid=1, device="cpu")
+        _set_heartbeat(db, rid, 100)
+    assert db.stale_runs(stale_after_s=60, sweep="other") == [theirs]
+    assert db.requeue_stale(stale_after_s=60, max_attempts=3, sweep="other") == [theirs]
+    assert db.statuses([mine, theirs]) == {mine: "running", theirs: "pending"}
+    assert db.requeue_stale(stale_after_s=60, max_attempts=3, sweep=spec.name) == [mine]
+
+
+def test_a_claim_is_judged_by_the_threshold_its_holder_declared(db_url: str) -> None:
+    db, spec, runs = _registered(db_url)
+    rid = runs[0].id
+    assert db.claim(rid, host="h", pid=1, device="cpu", stale_after_s=300)
+    assert db.get_run(rid)["stale_after_s"] == 300
+    _set_heartbeat(db, rid, 100)
+    # A sweep sharing the run, with a 1 s threshold, leaves the live holder alone ...
+    assert db.requeue_stale(stale_after_s=1, max_attempts=3) == []
+    # ... until the holder has been silent for longer than it promised.
+    _set_heartbeat(db, rid, 400)
+    assert db.requeue_stale(stale_after_s=1000, max_attempts=3) == [rid]
+    r = db.get_run(rid)
+    assert r["status"] == "pending" and "over 300 s from h pid 1" in r["error"]
+
+
+def test_devices_in_use_are_the_live_runs_of_this_host(db_url: str) -> None:
+    db, _, runs = _registered(db_url)
+    a, b, c, d, e = (r.id for r in runs[:5])
+    assert db.claim(a, host="gpu1", pid=1, device="cuda:0", stale_after_s=60)
+    assert db.claim(b, host="gpu1", pid=2, device="cuda:1", stale_after_s=60)
+    assert db.claim(c, host="gpu2", pid=3, device="cuda:0", stale_after_s=60)
+    assert db.claim(d, host="gpu1", pid=4, device="cuda:2", stale_after_s=60)
+    _set_heartbeat(db, d, 120)  # its worker is gone: it holds nothing
+    assert db.claim(e, host="gpu1", pid=5, device="cuda:3")
+    db.finish(e, "completed")
+    assert sorted(db.devices_in_use("gpu1", stale_after_s=60)) == ["cuda:0", "cuda:1"]
+    assert db.devices_in_use("gpu1", stale_after_s=60, exclude=[a]) == ["cuda:1"]
+    assert db.devices_in_use("elsewhere", stale_after_s=60) == []
+
+
+def test_server_time_is_the_clock_of_the_records(db_url: str) -> None:
+    db, _, runs = _registered(db_url)
+    before = db.server_time()
+    assert db.claim(runs[0].id, host="h", pid=1, device="cpu")
+    after = db.server_time()
+    r = db.get_run(runs[0].id)
+    assert before <= r["started_at"] <= after and r["heartbeat_at"] == r["started_at"]
+    assert abs((after - dt.datetime.now(dt.timezone.utc).replace(tzinfo=None)).total_seconds()) < 60
+
+
+def test_redacted_urls_and_errors_never_show_the_password() -> None:
+    from sweep.db import describe_db_error, redact, redact_url
+
+    url = "postgresql+psycopg://alice:s3cr%40t@db.example:5432/sweeps"
+    assert redact_url(url) == "postgresql+psycopg://alice:***@db.example:5432/sweeps"
+    assert "s3cr" not in redact(f"could not reach {url} (password s3cr@t)", url)
+    line = describe_db_error(RuntimeError(f"boom at {url}\nsecond line"), url)
+    assert "s3cr" not in line and "\n" not in line and "alice:***@db.example" in line
+
+
+def test_a_wrong_password_is_one_line_without_the_password(postgresql_url: str) -> None:
+    from sqlalchemy.engine import make_url
+    from sqlalchemy.exc import SQLAlchemyError
+
+    from sweep.db import describe_db_error
+
+    wrong = make_url(postgresql_url).set(password="not-the-Password-42").render_as_string(hide_password=False)
+    with pytest.raises(SQLAlchemyError) as err:
+        ResultsDB(wrong)
+    line = describe_db_error(err.value, wrong)
+    assert "not-the-Password-42" not in line and "\n" not in line
+    assert "password authentication failed" in line and ":***@127.0.0.1" in line
