@@ -102,8 +102,10 @@ def run_one(preset: str, steps: int, rounds: int, batch_size: int, threads: int,
             t1 = time.perf_counter()
             counter = FlopCounterMode(display=False) if count_flops else None
             with counter if counter is not None else nullcontext():
+                # A tree from before camera calibrations (--compare-with) has no such fields.
+                calibration = (batch.calibration, batch.target_calibration) if hasattr(batch, "calibration") else ()
                 terms = training_objective(model, batch.images, batch.target_images, batch.targets, weights,
-                                           batch.calibration, batch.target_calibration)
+                                           *calibration)
                 t2 = time.perf_counter()
                 optimiser.zero_grad(set_to_none=True)
                 terms.total.backward()
