@@ -30,7 +30,9 @@ ROOT = Path(__file__).resolve().parents[1]
 SMOKE = ROOT / "examples" / "smoke.yaml"
 TIMEOUT_S = 600
 
-pytestmark = pytest.mark.slow
+# The module fixture (the whole scripted sweep) runs inside its first test: give it room on a
+# loaded 2-core machine.
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(1800)]
 
 
 def _cli(*args: str) -> list[str]:
