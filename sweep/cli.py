@@ -2,6 +2,8 @@
 
     sweep run GRID [--dry-run] [--json] [--db URL] [--jobs N] [--retry-failed]
                    [--retry-diverged] [--results-dir DIR] [--quiet] [--backend local|slurm|ray] [--detach]
+    sweep agent [GRID | --sweep NAME] [--db URL] [--jobs N] [--results-dir DIR]
+                [--max-runs K] [--idle-exit SECONDS] [--backend local|slurm|ray] [--detach]
     sweep status [GRID | --sweep NAME] [--db URL] [--json]
     sweep cancel [GRID | --sweep NAME] [--db URL]
     sweep report [GRID | --sweep NAME] [--db URL] [--out DIR] [--latex] [--markdown] [--csv] [--no-figures]
@@ -93,11 +95,12 @@ def open_db(url: str, *, create: bool):
 
     from sweep.db import ResultsDB
 
+    from sweep.db import describe_db_error
+
     try:
         return ResultsDB(url)
     except (SQLAlchemyError, ImportError) as exc:  # unreadable file, unreachable server, missing driver
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise InputError(f"cannot open the results database {url}: {first}") from None
+        raise InputError(f"cannot open the {describe_db_error(exc, url)}") from None
 
 
 def _load(grid: Path):
@@ -130,24 +133,19 @@ def run(
                                         "(fast; Linux) or 'exec' a new interpreter per run")] = "fork",
     backend: Annotated[Optional[str], typer.Option("--backend", help="where runs train: local, slurm (a job "
                                                    "array) or ray (a task per run); default: executor.backend")] = None,
-    detach: Annotated[bool, typer.Option("--detach", help="slurm: return once the job array is submitted")] = False,
+    detach: Annotated[bool, typer.Option("--detach", help="slurm, ray: return once the tasks are submitted")] = False,
     cancel_removed: Annotated[bool, typer.Option("--cancel-removed", help="cancel the sweep's pending or running "
                                                  "runs that no row of GRID asks for any more (their results stay)")] = False,
 ) -> None:
-    """Train every run of GRID that is not finished yet (a rerun continues where it stopped)."""
-    from sweep.execution.protocol import heartbeat_for
-    from sweep.execution.scheduler import PlannedRun, SweepScheduler, SweepSettings
-    from sweep.live import make_reporter
+    """Train every run of GRID that is not finished yet (a rerun continues where it stopped):
+    register the grid, prepare its data, and train as an agent until every run is finished
+    (or, with --backend slurm|ray, have the engine's tasks train them, each an agent)."""
+    from sweep.execution.agent import AgentOptions, lines_wanted, progress_wanted
 
     try:
-        if launch not in ("fork", "exec"):
-            raise InputError(f"--launch: {launch!r} is not 'fork' or 'exec'")
+        _check_launch(launch)
         spec, runs = _load(grid)  # before anything touches the database
-        from sweep.execution.remote import resolve_backend
-
-        backend = resolve_backend(backend, spec.executor.backend)
-        if detach and backend == "local":
-            raise InputError("--detach needs --backend slurm or ray (a local sweep runs in this process)")
+        backend = _backend(backend, spec.executor, detach)
         url = resolve_db_url(db, results_dir)
         sqlite_path(url)
         if dry_run:
@@ -156,63 +154,126 @@ def run(
         database = open_db(url, create=True)
     except InputError as exc:
         raise fail(str(exc)) from None
+    options = AgentOptions(results_dir=results_dir, db_url=url, jobs=jobs, gpus_per_run=gpus_per_run,
+                           retry_failed=retry_failed, retry_diverged=retry_diverged,
+                           progress=progress_wanted(quiet, json_out), progress_lines=lines_wanted(quiet, json_out),
+                           launch=launch)
+    _act(database, spec.name, spec.executor, runs, options, quiet=quiet, json_out=json_out, register=spec,
+         backend=backend, detach=detach, cancel_removed=cancel_removed)
+
+
+@app.command()
+def agent(
+    grid: Annotated[Optional[Path], typer.Argument(help="the grid YAML file (registered, as `sweep run` does; or use --sweep)")] = None,
+    sweep: Annotated[Optional[str], typer.Option("--sweep", help="the sweep's name in the database: needs nothing but the database")] = None,
+    db: Annotated[Optional[str], typer.Option("--db", help=f"results database URL (default: ${DB_ENV} or sqlite:///<results-dir>/results.db)")] = None,
+    jobs: Annotated[Optional[int], typer.Option("--jobs", "-j", min=1, help="runs at a time on this machine (default: the grid's executor.jobs, else one per GPU x runs_per_gpu, else one per CPU core)")] = None,
+    results_dir: Annotated[Path, typer.Option("--results-dir", help="where runs, data and caches go (shared between machines for a run to resume on another)")] = DEFAULT_RESULTS_DIR,
+    gpus_per_run: Annotated[Optional[int], typer.Option("--gpus-per-run", min=1, help="GPUs (torch.distributed ranks) per run (default: the grid's executor.gpus_per_run)")] = None,
+    max_runs: Annotated[Optional[int], typer.Option("--max-runs", min=1, help="leave after claiming K runs, once they have ended")] = None,
+    idle_exit: Annotated[Optional[float], typer.Option("--idle-exit", min=0, help="leave after SECONDS with nothing to claim while other agents hold the rest (default: wait until every run is finished)")] = None,
+    json_out: Annotated[bool, typer.Option("--json", help="machine-readable output on stdout")] = False,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="print only problems and the final line")] = False,
+    launch: Annotated[str, typer.Option("--launch", help="how workers start: 'fork' or 'exec' (as for `sweep run`)")] = "fork",
+    backend: Annotated[Optional[str], typer.Option("--backend", help="local (this machine), or slurm / ray: submit "
+                                                   "one agent task per claimable run to the engine and watch")] = None,
+    detach: Annotated[bool, typer.Option("--detach", help="slurm, ray: return once the tasks are submitted")] = False,
+) -> None:
+    """Claim the sweep's pending runs and train them on this machine's slots. Start any number
+    of agents on any number of machines at any time: each run is trained once."""
+    from sweep.execution.agent import AgentOptions, lines_wanted, planned_from_database, progress_wanted
 
     try:
-        removed = _removed_runs(database, spec.name, runs)
-        database.register_sweep(spec, runs)
+        _check_launch(launch)
+        if (grid is None) == (sweep is None):
+            raise InputError("give the sweep's GRID file or --sweep NAME (one of them)")
+        spec, runs = _load(grid) if grid is not None else (None, None)
+        url = resolve_db_url(db, results_dir)
+        database = open_db(url, create=spec is not None)
+        if spec is None:
+            executor, planned = planned_from_database(database, sweep)
+        backend = _backend(backend, spec.executor if spec is not None else executor, detach)
+    except InputError as exc:
+        raise fail(str(exc)) from None
+    options = AgentOptions(results_dir=results_dir, db_url=url, jobs=jobs, gpus_per_run=gpus_per_run,
+                           max_runs=max_runs, idle_exit_s=idle_exit, progress=progress_wanted(quiet, json_out),
+                           progress_lines=lines_wanted(quiet, json_out), launch=launch)
+    if spec is not None:
+        _act(database, spec.name, spec.executor, runs, options, quiet=quiet, json_out=json_out, register=spec,
+             agent=True, backend=backend, detach=detach)
+    else:
+        _act(database, sweep, executor, planned, options, quiet=quiet, json_out=json_out, agent=True,
+             backend=backend, detach=detach)
+
+
+def _check_launch(launch: str) -> None:
+    if launch not in ("fork", "exec"):
+        raise InputError(f"--launch: {launch!r} is not 'fork' or 'exec'")
+
+
+def _backend(cli_value: str | None, executor: Any, detach: bool) -> str:
+    from sweep.execution.remote import resolve_backend
+
+    backend = resolve_backend(cli_value, executor.backend)
+    if detach and backend == "local":
+        raise InputError("--detach needs --backend slurm or ray (a local sweep runs in this process)")
+    return backend
+
+
+def _act(database: Any, name: str, executor: Any, runs: list, options: Any, *, quiet: bool, json_out: bool,
+         register: Any = None, agent: bool = False, backend: str = "local", detach: bool = False,
+         cancel_removed: bool = False) -> None:
+    """Register the grid (when given), then train the sweep's runs as an agent, or have the
+    engine's agent tasks train them; exits."""
+    import socket
+
+    from sweep.execution.agent import planned_from_specs, settings_for
+    from sweep.execution.scheduler import PlannedRun, SweepScheduler
+    from sweep.live import make_reporter
+
+    removed: dict[str, Any] = {}
+    try:
+        if register is not None:
+            removed = _removed_runs(database, name, runs)
+            database.register_sweep(register, runs)
     except RuntimeError as exc:  # a run id already stored with another configuration
         raise fail(str(exc)) from None
     except KeyboardInterrupt:
         raise fail("interrupted before any run started", code=130) from None
-    _report_removed(database, spec.name, removed, cancel=cancel_removed, console=_err_console() if json_out else Console(highlight=False))
-    ex = spec.executor
-    settings = SweepSettings(
-        results_dir=results_dir.resolve(),
-        db_url=url,
-        jobs=jobs if jobs is not None else ex.jobs,
-        runs_per_gpu=ex.runs_per_gpu,
-        gpus_per_run=gpus_per_run if gpus_per_run is not None else ex.gpus_per_run,
-        stale_after_s=ex.stale_after_s,
-        max_attempts=ex.max_attempts,
-        heartbeat_s=heartbeat_for(ex.stale_after_s),
-        retry_failed=retry_failed,
-        retry_diverged=retry_diverged,
-        progress=not quiet and not json_out and sys.stderr.isatty(),
-        progress_lines=not quiet and not (not json_out and sys.stderr.isatty()),
-        launch=launch,
-    )
-    planned = [
-        PlannedRun(id=r.id, config=r.config, seed=r.seed,
-                   labels=tuple(f"{m.table}: {m.row_label}" for m in r.memberships))
-        for r in runs
-    ]
+    _report_removed(database, name, removed, cancel=cancel_removed,
+                    console=_err_console() if json_out else Console(highlight=False))
+    planned = runs if runs and isinstance(runs[0], PlannedRun) else planned_from_specs(runs)
+    settings = settings_for(executor, options)
     # Human output goes to stderr under --json so that stdout holds the JSON alone.
     console = Console(stderr=json_out, highlight=False)
-    reporter = make_reporter(console, quiet=quiet, stale_after_s=ex.stale_after_s)
+    reporter = make_reporter(console, quiet=quiet, stale_after_s=executor.stale_after_s)
     if backend != "local":
-        outcome = _run_on_engine(database, spec, planned, backend=backend, url=url, settings=settings,
+        outcome = _run_on_engine(database, name, executor, planned, backend=backend, settings=settings,
                                  reporter=reporter, detach=detach)
         if detach and not outcome.interrupted and not outcome.prepare_returncode:
-            console.print(f"sweep {spec.name}: submitted; `sweep status --sweep {spec.name}` shows where it stands",
+            console.print(f"sweep {name}: submitted; `sweep status --sweep {name}` shows where it stands",
                           markup=False, highlight=False)
             raise typer.Exit(0)
     else:
         try:
-            outcome = SweepScheduler(database, spec.name, planned, settings, reporter).run()
+            outcome = SweepScheduler(database, name, planned, settings, reporter).run()
         except KeyboardInterrupt:  # before the scheduler took over the signals: nothing was started
             raise fail("interrupted before any run started", code=130) from None
 
+    local_agent = agent and backend == "local"
+    code = outcome.agent_exit_code if local_agent else outcome.exit_code
     if json_out:
-        print(json.dumps(outcome.to_dict(), indent=2))
+        print(json.dumps({**outcome.to_dict(), "exit_code": code}, indent=2))
     else:
         counts = outcome.to_dict()["counts"]
         parts = ", ".join(f"{n} {s}" for s, n in sorted(counts.items()))
         trained = f"trained {len(outcome.trained)} run(s)" if outcome.trained else "trained nothing"
-        line = f"sweep {spec.name}: {trained}; {len(outcome.statuses)} runs: {parts}"
+        who = f"agent on {socket.gethostname()} for sweep {name}" if local_agent else f"sweep {name}"
+        line = f"{who}: {trained}; {len(outcome.statuses)} runs: {parts}"
         if outcome.interrupted:
-            line += " (interrupted: `sweep run` again continues)"
+            line += f" (interrupted: `sweep {'agent' if agent else 'run'}` again continues)"
         console.print(line, markup=False, highlight=False)
-    raise typer.Exit(outcome.exit_code)
+    raise typer.Exit(code)
 
 
 def _removed_runs(database: Any, sweep: str, runs: list) -> dict[str, Any]:
@@ -244,15 +305,16 @@ def _report_removed(database: Any, sweep: str, removed: dict[str, Any], *, cance
         console.print(line, markup=False, highlight=False)
 
 
-def _run_on_engine(database: Any, spec: Any, planned: list, *, backend: str, url: str, settings: Any,
+def _run_on_engine(database: Any, name: str, executor: Any, planned: list, *, backend: str, settings: Any,
                    reporter: Any, detach: bool) -> Any:
-    """`sweep run --backend slurm|ray`: the engine trains, this process prepares and watches."""
+    """`--backend slurm|ray`: the engine's tasks train, this process prepares and watches."""
     from sweep.execution.remote import run_on_engine
 
     try:
-        return run_on_engine(database, spec, planned, backend=backend, db_url=url, results_dir=settings.results_dir,
-                             reporter=reporter, detach=detach, retry_failed=settings.retry_failed,
-                             retry_diverged=settings.retry_diverged, progress=settings.progress)
+        return run_on_engine(database, name, executor, planned, backend=backend, db_url=settings.db_url,
+                             results_dir=settings.results_dir, reporter=reporter, detach=detach,
+                             retry_failed=settings.retry_failed, retry_diverged=settings.retry_diverged,
+                             progress=settings.progress)
     except InputError as exc:
         raise fail(str(exc)) from None
     except RuntimeError as exc:  # the engine refused the submission (sbatch's or Ray's reason)
@@ -461,8 +523,7 @@ def search(
     """Optuna search over the alignment weights of GRID's `search:` block; every trial is a run."""
     import optuna
 
-    from sweep.execution.protocol import heartbeat_for
-    from sweep.execution.scheduler import SweepSettings
+    from sweep.execution.agent import AgentOptions, lines_wanted, progress_wanted, settings_for
     from sweep.live import make_reporter
     from sweep.search.runner import Search, describe_trials, print_summary
     from sweep.search.study import optuna_storage
@@ -488,14 +549,9 @@ def search(
         raise fail(str(exc)) from None
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     ex = spec.executor
-    settings = SweepSettings(
-        results_dir=results_dir.resolve(), db_url=url, jobs=jobs if jobs is not None else ex.jobs,
-        runs_per_gpu=ex.runs_per_gpu, stale_after_s=ex.stale_after_s, max_attempts=ex.max_attempts,
-        gpus_per_run=gpus_per_run if gpus_per_run is not None else ex.gpus_per_run,
-        heartbeat_s=heartbeat_for(ex.stale_after_s),
-        progress=not quiet and not json_out and sys.stderr.isatty(),
-        progress_lines=not quiet and not (not json_out and sys.stderr.isatty()), launch=launch,
-    )
+    settings = settings_for(ex, AgentOptions(results_dir=results_dir, db_url=url, jobs=jobs, gpus_per_run=gpus_per_run,
+                                             progress=progress_wanted(quiet, json_out),
+                                             progress_lines=lines_wanted(quiet, json_out), launch=launch))
     console = Console(stderr=json_out, highlight=False)
 
     def note(msg: str) -> None:
@@ -525,7 +581,28 @@ def search(
 
 
 def main() -> None:
-    app(prog_name="sweep")
+    """The console script: the app, with any database error that reaches it as one line
+    (its URL's password masked) and exit 1, never a traceback."""
+    from sqlalchemy.exc import SQLAlchemyError
+
+    try:
+        app(prog_name="sweep")
+    except SQLAlchemyError as exc:
+        from sweep.db import describe_db_error
+
+        _err_console().print(f"error: {describe_db_error(exc, _db_url_of(sys.argv[1:]))}", markup=False,
+                             highlight=False, soft_wrap=True)
+        sys.exit(1)
+
+
+def _db_url_of(argv: list[str]) -> str:
+    """The database URL a command line names (--db), else the environment's, else ''."""
+    for i, arg in enumerate(argv):
+        if arg == "--db" and i + 1 < len(argv):
+            return argv[i + 1]
+        if arg.startswith("--db="):
+            return arg[len("--db="):]
+    return os.environ.get(DB_ENV, "")
 
 
 if __name__ == "__main__":

@@ -843,6 +843,31 @@ class ResultsDB:
                  "last_activity": max(t for t in (updated, last) if t is not None)}
                 for name, updated, total, done, running, failed, last in rows]
 
+    def sweep_spec(self, sweep: str) -> dict[str, Any] | None:
+        """The sweep as last registered (SweepSpec.to_dict()), or None when it is not here."""
+        with self._read() as conn:
+            text = conn.execute(select(Sweep.spec_json).where(Sweep.name == sweep)).scalar()
+        return json.loads(text) if text is not None else None
+
+    def sweep_runs(self, sweep: str, *, table_order: Sequence[str] = ()) -> list[dict[str, Any]]:
+        """The sweep's runs as an agent trains them, from the database alone: id, config, seed and
+        "table: row" labels, seed-major, then in table order (`table_order`, else by name) and
+        row order, each run once, where it first appears."""
+        q = (select(Run.id, Run.config_json, Run.seed, Membership.table_name, Membership.row_label,
+                    Membership.row_index)
+             .join(Membership, Membership.run_id == Run.id).where(Membership.sweep == sweep))
+        with self._read() as conn:
+            rows = conn.execute(q).all()
+        rank = {name: i for i, name in enumerate(table_order)}
+        rows.sort(key=lambda r: (r.seed, rank.get(r.table_name, len(rank)), r.table_name, r.row_index))
+        out: dict[str, dict[str, Any]] = {}
+        for r in rows:
+            run = out.get(r.id)
+            if run is None:
+                run = out[r.id] = {"id": r.id, "config": json.loads(r.config_json), "seed": r.seed, "labels": []}
+            run["labels"].append(f"{r.table_name}: {r.row_label}")
+        return list(out.values())
+
     def memberships(self, sweep: str) -> pd.DataFrame:
         """The sweep's (table_name, row_label, row_index, row_group, run_id) rows, with each run's
         seed and status, in table row order."""

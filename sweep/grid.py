@@ -42,7 +42,14 @@ import model.config as model_config
 from model.config import RunConfig, uses_alignment
 from model.data.cache import data_format_versions
 from model.errors import InputError
-from sweep.execution.protocol import DEFAULT_MAX_ATTEMPTS, DEFAULT_RUNS_PER_GPU, DEFAULT_STALE_AFTER_S
+from sweep.execution.protocol import (
+    DEFAULT_HANG_AFTER_S,
+    DEFAULT_MAX_ATTEMPTS,
+    DEFAULT_RUNS_PER_GPU,
+    DEFAULT_STALE_AFTER_S,
+    MIN_BEATS_PER_STALE,
+    heartbeat_for,
+)
 
 # Sections of the grid file handed to RunConfig as they are.
 CONFIG_SECTIONS: tuple[str, ...] = ("data", "scene_graph", "text", "model", "train")
@@ -351,9 +358,28 @@ class _Executor(_Schema):
     # GPUs (torch.distributed ranks) one run trains on; train.batch_size stays the global batch.
     gpus_per_run: Annotated[int, Field(ge=1, le=64)] = 1
     stale_after_s: Annotated[float, Field(gt=0, allow_inf_nan=False)] = DEFAULT_STALE_AFTER_S
+    # None: derived from stale_after_s (protocol.heartbeat_for).
+    heartbeat_s: Annotated[float, Field(gt=0, allow_inf_nan=False)] | None = None
+    hang_after_s: Annotated[float, Field(gt=0, allow_inf_nan=False)] = DEFAULT_HANG_AFTER_S
     max_attempts: Annotated[int, Field(ge=1, le=100)] = DEFAULT_MAX_ATTEMPTS
     slurm: _Slurm = Field(default_factory=_Slurm)
     ray: _Ray = Field(default_factory=_Ray)
+
+    @model_validator(mode="after")
+    def _beats_per_stale(self) -> "_Executor":
+        # A holder must get several beats in before it counts as lost: one late beat on a
+        # loaded machine must never re-queue a live run.
+        beat = self.heartbeat_s if self.heartbeat_s is not None else heartbeat_for(self.stale_after_s)
+        if self.stale_after_s < MIN_BEATS_PER_STALE * beat:
+            raise PydanticCustomError(
+                "stale_beats", "stale_after_s ({stale:g} s) must be at least {n} heartbeats of {beat:g} s, "
+                "i.e. >= {low:g} s", {"stale": self.stale_after_s, "n": MIN_BEATS_PER_STALE, "beat": beat,
+                                      "low": MIN_BEATS_PER_STALE * beat})
+        if self.hang_after_s < MIN_BEATS_PER_STALE * beat:
+            raise PydanticCustomError(
+                "hang_beats", "hang_after_s ({hang:g} s) must be at least {n} heartbeats of {beat:g} s",
+                {"hang": self.hang_after_s, "n": MIN_BEATS_PER_STALE, "beat": beat})
+        return self
 
 
 class _Row(_Schema):
@@ -592,6 +618,8 @@ class ExecutorSettings:
     backend: str = "local"  # local | slurm | ray (`--backend` wins)
     slurm: SlurmSettings = field(default_factory=SlurmSettings)
     ray: RaySettings = field(default_factory=RaySettings)
+    heartbeat_s: float | None = None  # None: protocol.heartbeat_for(stale_after_s)
+    hang_after_s: float = DEFAULT_HANG_AFTER_S
 
     def to_dict(self) -> dict[str, Any]:
         import dataclasses
@@ -600,6 +628,26 @@ class ExecutorSettings:
         out["slurm"]["extra"] = dict(self.slurm.extra)
         out["slurm"]["setup"] = list(self.slurm.setup)
         return out
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "ExecutorSettings":
+        """The settings as to_dict() stored them with a registered sweep (`sweep agent --sweep`);
+        keys this version does not know are left out, missing ones take their defaults."""
+        import dataclasses
+
+        def known(klass: type, values: Mapping[str, Any] | None) -> dict[str, Any]:
+            names = {f.name for f in dataclasses.fields(klass)}
+            return {k: v for k, v in (values or {}).items() if k in names}
+
+        slurm = known(SlurmSettings, d.get("slurm"))
+        if "setup" in slurm:
+            slurm["setup"] = tuple(slurm["setup"])
+        top = {k: v for k, v in known(cls, d).items() if k not in ("slurm", "ray")}
+        return cls(**top, slurm=SlurmSettings(**slurm), ray=RaySettings(**known(RaySettings, d.get("ray"))))
+
+    @property
+    def heartbeat_interval_s(self) -> float:
+        return self.heartbeat_s if self.heartbeat_s is not None else heartbeat_for(self.stale_after_s)
 
 
 @dataclass(frozen=True)

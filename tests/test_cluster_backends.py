@@ -120,8 +120,9 @@ def test_release_hands_a_run_back_without_counting_the_attempt(db):
 
 
 class StandInEngine:
-    """Plays each submitted task at the next live_tasks() call: `script` says what each
-    round's tasks do to the run they take (complete it, or die and hand it back)."""
+    """Plays each submitted task at the next live_tasks() call, as its agent would: the task
+    claims the sweep's next claimable run, and `script` says what each round's tasks do to it
+    (complete it, or die and hand it back)."""
 
     name = "stand-in"
 
@@ -133,16 +134,23 @@ class StandInEngine:
         self.stopped = False
 
     def submit(self, commands):
-        ids = [c.argv[c.argv.index("--run-id") + 1] for c in commands]
-        self.rounds.append(ids)
-        self.pending = ids
-        return f"{len(ids)} task(s)"
+        for c in commands:  # interchangeable agents of this sweep, one run each
+            argv = list(c.argv)
+            assert argv[argv.index("agent") + 1:argv.index("agent") + 3] == ["--sweep", "cluster"]
+            assert argv[argv.index("--max-runs") + 1] == "1"
+        self.pending = [None] * len(commands)
+        self.rounds.append([])
+        return f"{len(commands)} task(s)"
 
     def live_tasks(self) -> int:
         if self.pending:
             actions = self.script[len(self.rounds) - 1]
-            for rid, action in zip(self.pending, actions):
-                assert self.db.claim(rid, host="node", pid=1, device="cpu")
+            # The round's tasks run at once: each claims a run before any of them ends.
+            for _ in self.pending:
+                rid = self.db.claim_next("cluster", host="node", pid=1, device="cpu")
+                assert rid is not None, "a task found nothing to claim"
+                self.rounds[-1].append(rid)
+            for rid, action in zip(self.rounds[-1], actions):
                 attempt = int(self.db.get_run(rid)["attempts"])
                 if action == "complete":
                     self.db.finish(rid, "completed", attempt=attempt)
@@ -176,11 +184,11 @@ class Notes:
 
 
 def _drive(database, planned, engine, tmp_path):
-    from sweep.execution.remote import worker_commands
+    from sweep.execution.remote import agent_commands
 
     return drive(database, "cluster", planned, engine, Notes(),
                  DriverSettings(stale_after_s=60, max_attempts=3, refresh_s=0.01),
-                 worker_commands(tmp_path, heartbeat_s=5))
+                 agent_commands("cluster", tmp_path))
 
 
 def test_driver_submits_one_task_per_unfinished_run_then_only_the_handed_back_ones(db, tmp_path):

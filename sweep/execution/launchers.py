@@ -12,10 +12,11 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol
 
+from sweep.execution.protocol import DB_ENV
 from sweep.execution.slots import Slot
 from sweep.execution.worker import forked_main
 
@@ -172,10 +173,11 @@ class ForkLauncher:
     # avoids that for a script, and preloading sweep.cli makes it cheap for `python -m`).
     PRELOAD = ("__main__", "sweep.cli", WORKER_MODULE, "sweep.db", "model.train")
 
-    def __init__(self, args: WorkerArgs, *, preload: Sequence[str] = ()) -> None:
+    def __init__(self, args: WorkerArgs, *, preload: Sequence[str] = (), env: Mapping[str, str] | None = None) -> None:
         import multiprocessing
 
         self.args = args
+        self.env = dict(env or {})  # for every worker, under its slot's (the database URL)
         self.ctx = multiprocessing.get_context("forkserver")
         self.ctx.set_forkserver_preload(list(self.PRELOAD) + [m for m in preload if m not in self.PRELOAD])
 
@@ -187,7 +189,7 @@ class ForkLauncher:
 
     def start(self, run: "PlannedRun", slot: Slot, attempt: int, *, log_path: Path) -> ProcessHandle:
         log_path.parent.mkdir(parents=True, exist_ok=True)
-        return self.start_args(self.args(run, slot, attempt), dict(slot.env), log_path=log_path,
+        return self.start_args(self.args(run, slot, attempt), {**self.env, **slot.env}, log_path=log_path,
                                name=f"sweep-worker-{run.id}")
 
     def start_args(self, args: list[str], env: dict[str, str], *, log_path: Path | None,
@@ -205,12 +207,12 @@ def fork_available() -> bool:
 
 
 def default_worker_args(settings: SweepSettings) -> WorkerArgs:
-    """The arguments of `python -m sweep.execution.worker` for one run."""
+    """The arguments of `python -m sweep.execution.worker` for one run. The database URL is
+    not among them: the worker finds it in its environment (worker_env)."""
 
     def args(run: PlannedRun, slot: Slot, attempt: int) -> list[str]:
         return [
             "run",
-            "--db", settings.db_url,
             "--run-id", run.id,
             "--results-dir", str(settings.results_dir),
             "--threads", str(slot.threads),
@@ -223,6 +225,11 @@ def default_worker_args(settings: SweepSettings) -> WorkerArgs:
     return args
 
 
+def worker_env(settings: SweepSettings) -> dict[str, str]:
+    """What every worker's environment adds to the scheduler's: the database URL."""
+    return {DB_ENV: settings.db_url}
+
+
 def default_worker_argv(settings: SweepSettings) -> WorkerArgs:
     args = default_worker_args(settings)
     return lambda run, slot, attempt: [sys.executable, "-m", WORKER_MODULE, *args(run, slot, attempt)]
@@ -230,12 +237,12 @@ def default_worker_argv(settings: SweepSettings) -> WorkerArgs:
 
 def default_prepare_args(settings: SweepSettings, configs_file: Path, sweep: str) -> list[str]:
     """The arguments of `python -m sweep.execution.worker` for the shared preparation of
-    `sweep` (its progress is recorded in the sweep's results database)."""
+    `sweep` (its progress is recorded in the sweep's results database, whose URL the child
+    finds in its environment: worker_env)."""
     return [
         "prepare",
         "--configs", str(configs_file),
         "--results-dir", str(settings.results_dir),
-        "--db", settings.db_url,
         "--sweep", sweep,
         "--progress" if settings.progress else "--no-progress",
         "--progress-lines" if settings.progress_lines else "--no-progress-lines",

@@ -40,7 +40,7 @@ def configs_file(configs: Sequence[dict], folder: Path) -> Iterator[Path]:
 
 def start_forked(fork: ForkLauncher, args: list[str], *, progress: bool) -> ProcessHandle:
     """The preparation forked from the fork server (its imports are done already)."""
-    return fork.start_args(args, _quiet_env(progress), log_path=None)
+    return fork.start_args(args, {**fork.env, **_quiet_env(progress)}, log_path=None)
 
 
 def start_exec(argv: list[str], base_env: dict[str, str], *, progress: bool) -> ProcessHandle:

@@ -24,8 +24,8 @@ PREEMPT_SIGNAL = signal.SIGUSR2
 # The engine's name for the task a worker runs in (a SLURM array task "12345_7"), set by the
 # SLURM and Ray backends; the worker records it in its progress for `sweep status`.
 ENGINE_JOB_ENV = "SGSWEEP_ENGINE_JOB"
-# The results database URL for a worker started without --db (the cluster backends pass it
-# this way, so that a password never appears on a command line).
+# The results database's URL reaches a worker through its environment, never its command
+# line, where `ps` would show a password to every user of the machine.
 DB_ENV = "SGSWEEP_DB"
 
 DEFAULT_HEARTBEAT_S = 5.0
@@ -33,13 +33,19 @@ DEFAULT_HEARTBEAT_S = 5.0
 # heartbeat, so that a loaded machine or a slow database never re-queues a live run.
 DEFAULT_STALE_AFTER_S = 300.0
 DEFAULT_MAX_ATTEMPTS = 3
+# A worker whose process lives and beats but shows no progress (no training step, no
+# evaluation, its main thread standing still) for this long is hung: killed and re-queued.
+DEFAULT_HANG_AFTER_S = 1800.0
+# A stale threshold must leave a holder this many heartbeats before it counts as lost.
+MIN_BEATS_PER_STALE = 3
 DEFAULT_RUNS_PER_GPU = 1
 # How long workers get to exit after SIGTERM (they stop after their current step) before SIGKILL.
 DEFAULT_GRACE_S = 30.0
 
 
 def heartbeat_for(stale_after_s: float) -> float:
-    """The heartbeat interval for a staleness threshold: a tenth of it, within 0.5-5 s."""
+    """The heartbeat interval for a staleness threshold: a tenth of it, within 0.5-5 s (the
+    grid's validation keeps the threshold at MIN_BEATS_PER_STALE beats or more)."""
     return min(DEFAULT_HEARTBEAT_S, max(0.5, stale_after_s / 10))
 
 

@@ -1,11 +1,12 @@
-"""The Ray backend: each unfinished run is a Ray task that runs the run's worker.
+"""The Ray backend: each unfinished run gets a Ray task that runs an agent for one run.
 
 A task asks Ray for `cpus_per_run` and `gpus_per_run`; Ray places it and sets
-CUDA_VISIBLE_DEVICES for it, and the worker claims its run in the shared database and trains
-it on exactly those resources. The worker is a child process of the task with a parent-death
-signal: when Ray's worker process dies (a lost node, `kill -9`), the run's worker stops at the
-next training step, the run goes back to the queue, and Ray retries the task, which resumes
-the run from its checkpoint. Ctrl-C on the driver cancels the tasks the same way.
+CUDA_VISIBLE_DEVICES for it, and its agent claims a run in the shared database and trains it
+on exactly those resources. The agent is a child process of the task with a parent-death
+signal: when Ray's worker process dies (a lost node, `kill -9`), the agent stops the run's
+worker at the next training step, the run goes back to the queue, and Ray retries the task,
+whose agent resumes the run from its checkpoint. Ctrl-C on the driver cancels the tasks the
+same way.
 
 (Named ray_backend so that it never shadows the `ray` package.)
 """
@@ -52,7 +53,7 @@ def _die_with_parent() -> None:
 
 
 def run_agent(command: TaskCommand, env: dict[str, str], grace_s: float = 60.0) -> int:
-    """The body of a Ray task: its command (the run's worker) as a child process; its exit status."""
+    """The body of a Ray task: its command (an agent for one run) as a child process; its exit status."""
     job = f"Ray task {ray_task_id()}"
     proc = command.start({**os.environ, **env, ENGINE_JOB_ENV: job}, preexec_fn=_die_with_parent)
     try:

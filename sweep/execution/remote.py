@@ -1,11 +1,13 @@
 """A sweep on a cluster engine (SLURM, Ray): prepare here, submit tasks, watch the database.
 
 The engine places the tasks; the database stays the single source of truth. The driver
-submits one task per unfinished run (never more), each training its run through the worker
-(claim, heartbeat, resume from checkpoint, record), then shows the live view from the
-database until every run has ended. A run whose task handed it back (a crash, a lost node, a
-preemption) is trained again by its requeued task, or, once every task has ended, by a new
-round of tasks for exactly those runs, as long as each round finishes something.
+submits one task per unfinished run (never more). Each task is an agent (`sweep agent
+--sweep NAME --max-runs 1`) that claims one claimable run, trains it through the worker
+(heartbeat, resume from checkpoint, record) and leaves, so tasks are interchangeable. The
+driver then shows the live view from the database until every run has ended. A run whose task
+handed it back (a crash, a lost node, a preemption) is trained again by a requeued or retried
+task, or, once every task has ended, by a new round of tasks, one per such run, as long as each
+round finishes something.
 """
 
 from __future__ import annotations
@@ -23,10 +25,13 @@ from model.errors import InputError
 from sweep.execution.cancel import CANCEL_NOTE
 from sweep.execution.launchers import WORKER_MODULE
 from sweep.execution.preparation import configs_file
-from sweep.execution.protocol import heartbeat_for, run_dir_for
+from sweep.execution.protocol import DB_ENV
 from sweep.execution.scheduler import PlannedRun, SweepOutcome
 from sweep.execution.slots import Slot
 from sweep.execution.tasks import TaskCommand
+
+# The command line of an agent task (`python -m sweep.cli agent ...`).
+CLI_MODULE = "sweep.cli"
 from sweep.rows import RunRow, last_line, read_runs
 from sweep.states import CLAIMABLE, FINISHED
 
@@ -200,16 +205,25 @@ def make_engine(backend: str, executor: Any, *, sweep: str, results_dir: Path, e
     raise ValueError(f"no engine for backend {backend!r}")
 
 
-def worker_commands(results_dir: Path, *, heartbeat_s: float) -> Callable[[list[str]], list[TaskCommand]]:
-    """Task commands that each train one given run (the worker, which claims it and resumes it
-    from its checkpoint), logging to its worker.log; the database URL comes from the task's
-    environment (SGSWEEP_DB)."""
+def agent_commands(sweep: str, results_dir: Path, *, log_dir: Path | None = None
+                   ) -> Callable[[list[str]], list[TaskCommand]]:
+    """One task command per run: an agent that claims one of the sweep's claimable runs (any of
+    them: the tasks are interchangeable, so a requeued or retried task simply claims what is
+    left), trains it on the task's resources and leaves. The agent reads the sweep from the
+    database (the URL comes from the task's environment, SGSWEEP_DB); its worker logs to the
+    run's worker.log, the agent itself to `log_dir`/task-<i>.log or the engine's own log."""
+
+    submitted = 0  # tasks so far: each task's log gets a name of its own
 
     def commands(run_ids: list[str]) -> list[TaskCommand]:
-        return [TaskCommand(argv=(sys.executable, "-m", WORKER_MODULE, "run", "--run-id", rid, "--results-dir",
-                                  str(results_dir), "--heartbeat-s", f"{heartbeat_s:g}"),
-                            log_path=str(run_dir_for(results_dir, rid) / "worker.log"))
-                for rid in run_ids]
+        nonlocal submitted
+        # The agent's preparation finds the data this driver prepared and returns at once; a
+        # worker is one interpreter (exec): a fork server would cost more than it saves here.
+        argv = (sys.executable, "-m", CLI_MODULE, "agent", "--sweep", sweep, "--results-dir", str(results_dir),
+                "--max-runs", "1", "--idle-exit", "0", "--jobs", "1", "--launch", "exec")
+        first, submitted = submitted, submitted + len(run_ids)
+        return [TaskCommand(argv=argv, log_path=str(log_dir / f"task-{first + i}.log") if log_dir else None)
+                for i in range(len(run_ids))]
 
     return commands
 
@@ -223,36 +237,38 @@ def prepare_shared_data(configs: Sequence[dict], results_dir: Path, *, progress:
         return subprocess.run(argv, stdin=subprocess.DEVNULL, stdout=sys.stderr, check=False).returncode
 
 
-def run_on_engine(database: Any, spec: Any, planned: Sequence[PlannedRun], *, backend: str, db_url: str,
-                  results_dir: Path, reporter: Any, detach: bool, retry_failed: bool = False,
+def run_on_engine(database: Any, sweep: str, executor: Any, planned: Sequence[PlannedRun], *, backend: str,
+                  db_url: str, results_dir: Path, reporter: Any, detach: bool, retry_failed: bool = False,
                   retry_diverged: bool = False, progress: bool = False,
                   task_commands: Callable[[list[str]], list[TaskCommand]] | None = None) -> SweepOutcome:
-    """`sweep run --backend slurm|ray`: prepare here, submit the tasks, watch (or detach)."""
-    ex = spec.executor
+    """`--backend slurm|ray`: prepare here, submit an agent task per claimable run, watch (or
+    detach). `executor` is the sweep's ExecutorSettings."""
     order = [r.id for r in planned]
     retry_from = [st for st, on in (("failed", retry_failed), ("diverged", retry_diverged)) if on]
     if retry_from:
-        rows = read_runs(database, spec.name)
+        rows = read_runs(database, sweep)
         ids = [rid for rid in order if rows.get(rid) and rows[rid].status in retry_from]
         if ids:
             n = database.reset(ids, from_statuses=retry_from)
             reporter.note(f"reset {n} {'/'.join(retry_from)} run(s) for a retry")
-    rows = read_runs(database, spec.name)
+    rows = read_runs(database, sweep)
     todo = [r for r in planned if rows.get(r.id) and rows[r.id].status in CLAIMABLE]
     # The engine is set up first: a missing client or an unreachable cluster is reported before
     # minutes of preparation.
-    engine = make_engine(backend, ex, sweep=spec.name, results_dir=results_dir, env={"SGSWEEP_DB": db_url})
+    engine = make_engine(backend, executor, sweep=sweep, results_dir=results_dir, env={DB_ENV: db_url})
     try:
         if todo:
             reporter.note(f"preparing shared data for {len(todo)} run(s)")
             rc = prepare_shared_data([r.config for r in todo], results_dir, progress=progress)
             if rc != 0:
-                outcome = SweepOutcome(sweep=spec.name, slots=[], statuses={}, trained=[], prepare_returncode=rc)
+                outcome = SweepOutcome(sweep=sweep, slots=[], statuses={}, trained=[], prepare_returncode=rc)
                 reporter.note(f"preparation failed (exit {rc}); nothing was submitted")
                 outcome.statuses = {rid: rows[rid].status for rid in order if rid in rows}
                 return outcome
-        commands = task_commands or worker_commands(results_dir, heartbeat_s=heartbeat_for(ex.stale_after_s))
-        settings = DriverSettings(stale_after_s=ex.stale_after_s, max_attempts=ex.max_attempts, detach=detach)
-        return drive(database, spec.name, planned, engine, reporter, settings, commands)
+        log_dir = None if backend == "slurm" else results_dir / backend / sweep  # submitit keeps its own
+        commands = task_commands or agent_commands(sweep, results_dir, log_dir=log_dir)
+        settings = DriverSettings(stale_after_s=executor.stale_after_s, max_attempts=executor.max_attempts,
+                                  detach=detach)
+        return drive(database, sweep, planned, engine, reporter, settings, commands)
     finally:
         engine.close()

@@ -38,13 +38,16 @@ from sweep.execution.launchers import (
     exit_sentinel,
     fork_available,
     signal_group,
+    worker_env,
 )
 from sweep.execution.protocol import (
     DEFAULT_GRACE_S,
+    DEFAULT_HANG_AFTER_S,
     DEFAULT_HEARTBEAT_S,
     DEFAULT_MAX_ATTEMPTS,
     DEFAULT_RUNS_PER_GPU,
     DEFAULT_STALE_AFTER_S,
+    ENGINE_JOB_ENV,
     PREEMPT_SIGNAL,
     run_dir_for,
 )
@@ -66,9 +69,15 @@ class WorkerProcess:
     term_sent_at: float | None = None
     sentinel: int | None = None  # readable once the process exits (launchers.exit_sentinel)
     _own_sentinel: bool = False
+    # Hang detection: the worker's last progress report seen, when it changed (monotonic), and
+    # why the worker was killed when it stood still for too long.
+    progress_mark: Any = None
+    progress_at: float = 0.0
+    hung: str | None = None
 
     def __post_init__(self) -> None:
         self.sentinel, self._own_sentinel = exit_sentinel(self.popen)
+        self.progress_at = self.started_at
 
     def release(self) -> None:
         """Close the exit descriptor once the process is reaped."""
@@ -79,6 +88,9 @@ class WorkerProcess:
     @property
     def pid(self) -> int:
         return self.popen.pid
+
+
+STARTUP_HANG_FACTOR = 4
 
 
 class Every:
@@ -118,12 +130,13 @@ class _Loop:
 class ResultsStore(Protocol):
     """The part of sweep.db.ResultsDB the scheduler uses."""
 
-    def claim(self, run_id: str, *, host: str, pid: int, device: str) -> bool: ...
+    def claim(self, run_id: str, *, host: str, pid: int, device: str, stale_after_s: float | None = None) -> bool: ...
     def get_run(self, run_id: str) -> dict | None: ...
     def finish(self, run_id: str, status: str, *, error: str | None = None, train_seconds: float | None = None,
                attempt: int | None = None) -> bool: ...
     def release(self, run_id: str, *, attempt: int, error: str | None = None) -> bool: ...
-    def requeue_stale(self, *, stale_after_s: float, max_attempts: int) -> list[str]: ...
+    def requeue_stale(self, *, stale_after_s: float, max_attempts: int, sweep: str | None = None) -> list[str]: ...
+    def devices_in_use(self, host: str, *, stale_after_s: float, exclude: Iterable[str] = ()) -> list[str]: ...
     def heartbeat(self, run_id: str, *, pid: int, progress: dict | None = None, attempt: int | None = None) -> bool: ...
     def reset(self, run_ids: Iterable[str], *, from_statuses: Iterable[str]) -> int: ...
     def runs_by_id(self, run_ids: Iterable[str]) -> Any: ...
@@ -141,6 +154,12 @@ class SweepSettings:
     heartbeat_s: float = DEFAULT_HEARTBEAT_S
     stale_after_s: float = DEFAULT_STALE_AFTER_S
     max_attempts: int = DEFAULT_MAX_ATTEMPTS
+    hang_after_s: float = DEFAULT_HANG_AFTER_S
+    # An agent's limits: leave once this many runs were claimed and have ended; leave after
+    # this many seconds with nothing of ours running and nothing claimable (None: wait until
+    # every run of the sweep is finished, re-queueing runs whose holder was lost).
+    max_runs: int | None = None
+    idle_exit_s: float | None = None
     retry_failed: bool = False
     retry_diverged: bool = False
     grace_s: float = DEFAULT_GRACE_S
@@ -196,6 +215,16 @@ class SweepOutcome:
         if any(s not in SETTLED for s in self.statuses.values()):
             return 1  # failed, or unfinished
         return 0
+
+    @property
+    def agent_exit_code(self) -> int:
+        """An agent's exit status, by the runs it trained (others may still be training the
+        rest): 0, 1 when one of them failed or the preparation did, 2 for bad input, 130."""
+        if self.prepare_returncode:
+            return 2 if self.prepare_returncode == 2 else 1
+        if self.interrupted:
+            return 130
+        return 1 if any(self.statuses.get(rid) == RunStatus.FAILED for rid in self.trained) else 0
 
     def to_dict(self) -> dict:
         counts: dict[str, int] = {}
@@ -278,12 +307,17 @@ class SweepScheduler:
         self._signals = 0
         self._preempted = False
         self._base_env = dict(os.environ)
-        self._exec = ExecLauncher(worker_argv or default_worker_argv(settings), self._base_env)
+        self._exec = ExecLauncher(worker_argv or default_worker_argv(settings), {**self._base_env, **worker_env(settings)})
         self.launcher: Launcher = self._exec
         if worker_argv is None and settings.launch == "fork" and fork_available():
-            self.launcher = ForkLauncher(default_worker_args(settings), preload=preload)
+            self.launcher = ForkLauncher(default_worker_args(settings), preload=preload, env=worker_env(settings))
         self._first_start: float | None = None
         self._last_exit: float | None = None
+        self._claims = 0  # runs this scheduler claimed (for settings.max_runs)
+        self._idle_since: float | None = None
+        self._held_check = Every(settings.refresh_s)
+        self._held: dict[str, int] | None = None  # GPU id -> live runs of other processes on this host
+        self._all_slots: list[Slot] = []
 
     # --- signals
 
@@ -298,18 +332,21 @@ class SweepScheduler:
             self._preempted = True
             self._signals += 1
 
-    def _install_signals(self) -> tuple[Any, Any, Any] | None:
+    # A dropped ssh session hangs up: stop as for Ctrl-C or SIGTERM. (Workers have sessions of
+    # their own and see none of these; the scheduler stops them.)
+    STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+
+    def _install_signals(self) -> dict[int, Any] | None:
         if not self.install_signal_handlers:
             return None
-        return (signal.signal(signal.SIGINT, self._on_signal), signal.signal(signal.SIGTERM, self._on_signal),
-                signal.signal(PREEMPT_SIGNAL, self._on_preempt))
+        old = {sig: signal.signal(sig, self._on_signal) for sig in self.STOP_SIGNALS}
+        old[PREEMPT_SIGNAL] = signal.signal(PREEMPT_SIGNAL, self._on_preempt)
+        return old
 
     @staticmethod
-    def _restore_signals(old: tuple[Any, Any, Any] | None) -> None:
-        if old is not None:
-            signal.signal(signal.SIGINT, old[0])
-            signal.signal(signal.SIGTERM, old[1])
-            signal.signal(PREEMPT_SIGNAL, old[2])
+    def _restore_signals(old: dict[int, Any] | None) -> None:
+        for sig, handler in (old or {}).items():
+            signal.signal(sig, handler)
 
     def request_stop(self) -> None:
         """Stop as Ctrl-C would (used by embedding code and tests)."""
@@ -372,7 +409,7 @@ class SweepScheduler:
         data; the queue of runs to train, or None when there is nothing to train (or the
         preparation failed or was interrupted)."""
         s = self.settings
-        requeued = self.db.requeue_stale(stale_after_s=s.stale_after_s, max_attempts=s.max_attempts)
+        requeued = self.db.requeue_stale(stale_after_s=s.stale_after_s, max_attempts=s.max_attempts, sweep=self.sweep)
         if any(r in self.runs for r in requeued):
             n = sum(1 for r in requeued if r in self.runs)
             outcome.notes.append(f"re-queued {n} stale run(s) whose heartbeat stopped")
@@ -390,8 +427,12 @@ class SweepScheduler:
         queue = deque(self._with_status(rows, CLAIMABLE))
         elsewhere = self._with_status(rows, [RunStatus.RUNNING])
         gpus = self.gpus if self.gpus is not None else (detect_gpus(self._base_env) if queue or elsewhere else [])
-        outcome.slots = plan_slots(max(len(queue) + len(elsewhere), self.planned_slots or 0), gpus=gpus,
-                                   runs_per_gpu=s.runs_per_gpu, jobs=s.jobs, gpus_per_run=s.gpus_per_run)
+        wanted = max(len(queue) + len(elsewhere), self.planned_slots or 0)
+        if s.max_runs is not None:
+            wanted = min(wanted, s.max_runs)
+        outcome.slots = plan_slots(wanted, gpus=gpus, runs_per_gpu=s.runs_per_gpu, jobs=s.jobs,
+                                   gpus_per_run=s.gpus_per_run)
+        self._all_slots = list(outcome.slots)
         for note in outcome.notes:
             self.reporter.note(note)
         if not queue and not elsewhere:
@@ -432,7 +473,7 @@ class SweepScheduler:
                     self._fall_back_to_exec(exc)
             if proc is None:
                 argv = (self.prepare_argv or (lambda f: default_prepare_argv(self.settings, f, self.sweep)))(path)
-                proc = preparation.start_exec(argv, self._base_env, progress=progress)
+                proc = preparation.start_exec(argv, {**self._base_env, **worker_env(self.settings)}, progress=progress)
             rc = preparation.wait(proc, poll_s=self.settings.poll_s * 5, signals=lambda: self._signals)
         return rc, time.monotonic() - t0
 
@@ -456,15 +497,21 @@ class SweepScheduler:
                     self._refill_into(loop.queue)
                 self._fill_slots(loop, outcome)
             if loop.refresh.due(now):
-                self.reporter.refresh(self._rows(), {r: w.slot for r, w in self.active.items()})
+                rows = self._rows()
+                self.reporter.refresh(rows, {r: w.slot for r, w in self.active.items()})
+                if not loop.stopping:
+                    self._kill_hung(rows, now)
             if loop.beat.due(now):
                 self._beat_for_workers()
             if not loop.stopping and loop.stale_check.due(now):
                 self._requeue_stale_into(loop.queue)
+            if self._max_runs_reached():
+                loop.queue.clear()
             if not self.active and (loop.stopping or not loop.queue):
-                if loop.stopping or not self._wait_for_others(loop.queue):
+                if loop.stopping or self._max_runs_reached() or not self._wait_for_others(loop.queue):
                     return
                 continue
+            self._idle_since = None
             self._wait_for_exit(s.poll_s)
 
     # --- the loop's steps
@@ -515,18 +562,75 @@ class SweepScheduler:
                 loop.queue.appendleft(rid)
         return exited
 
+    def _max_runs_reached(self) -> bool:
+        return self.settings.max_runs is not None and self._claims >= self.settings.max_runs
+
     def _fill_slots(self, loop: _Loop, outcome: SweepOutcome) -> None:
-        while loop.free and loop.queue:
+        while loop.free and loop.queue and not self._max_runs_reached():
+            slot = self._usable_slot(loop.free)
+            if slot is None:  # every free slot's GPU is held by a live run of another process
+                return
             rid = loop.queue.popleft()
-            slot = loop.free.pop(0)
+            loop.free.remove(slot)
             wp = self._launch(rid, slot)
             if wp is None:  # another process holds it
-                loop.free.insert(0, slot)
+                loop.free.append(slot)
+                loop.free.sort(key=lambda sl: sl.index)
                 continue
             if self._first_start is None:
                 self._first_start = wp.started_at
             if rid not in outcome.trained:
                 outcome.trained.append(rid)
+
+    def _usable_slot(self, free: list[Slot]) -> Slot | None:
+        """The first free slot whose GPUs have room: a GPU is not used while live runs of other
+        processes on this host (orphans of a killed `sweep run`, another sweep) hold as many
+        runs on it as this scheduler has slots there. CPU slots always are."""
+        if not any(sl.device != "cpu" for sl in free) or os.environ.get(ENGINE_JOB_ENV):
+            # Under SLURM or Ray the engine gave this task its GPUs, and other tasks' "cuda:0"
+            # is another device (each task numbers its own visible devices from 0).
+            return free[0] if free else None
+        if self._held_check.due(time.monotonic()) or self._held is None:
+            try:
+                held = self.db.devices_in_use(self.host, stale_after_s=self.settings.stale_after_s,
+                                              exclude=list(self.active))
+                self._held = {}
+                for dev in held:
+                    for gpu in _gpu_ids(dev):
+                        self._held[gpu] = self._held.get(gpu, 0) + 1
+            except Exception:  # a busy database: judge by the last answer
+                self._held = self._held or {}
+        for slot in free:
+            if slot.device == "cpu":
+                return slot
+            if all(self._on_gpu(gpu, self._all_slots) > self._on_gpu(gpu, [w.slot for w in self.active.values()])
+                   + self._held.get(gpu, 0) for gpu in _gpu_ids(slot.device)):
+                return slot
+        return None
+
+    @staticmethod
+    def _on_gpu(gpu: str, slots: Iterable[Slot]) -> int:
+        return sum(1 for sl in slots if gpu in _gpu_ids(sl.device))
+
+    def _kill_hung(self, rows: dict[str, RunRow], now: float) -> None:
+        """Kill workers that live (and beat) but have shown no progress for hang_after_s; their
+        runs are re-queued (or failed at max_attempts) with the reason, when they are reaped."""
+        limit = self.settings.hang_after_s
+        for rid, wp in self.active.items():
+            row = rows.get(rid)
+            if row is None or wp.hung is not None:
+                continue
+            mark = row.progress  # any change counts: a step, an evaluation, the main thread moving
+            # Until its first report a worker is starting (imports, a CUDA context): on a loaded
+            # machine that can take long, so it gets several times the limit.
+            allowed = limit if mark else STARTUP_HANG_FACTOR * limit
+            if mark != wp.progress_mark:
+                wp.progress_mark, wp.progress_at = mark, now
+            elif now - wp.progress_at > allowed:
+                wp.hung = (f"hung: no training step, evaluation or other progress for over {allowed:g} s "
+                           f"(pid {wp.pid}{'' if mark else ', still starting'}); killed")
+                self.reporter.note(f"run {rid}: {wp.hung}")
+                signal_group(wp.popen, signal.SIGKILL)
 
     def _beat_for_workers(self) -> None:
         """Beat for our workers too: a worker that is still importing (or whose own heartbeat
@@ -541,7 +645,7 @@ class SweepScheduler:
         """Runs of this sweep held by workers elsewhere that stopped beating go back to the
         queue (the database decides; a run re-queued here resumes from its checkpoint)."""
         s = self.settings
-        for rid in self.db.requeue_stale(stale_after_s=s.stale_after_s, max_attempts=s.max_attempts):
+        for rid in self.db.requeue_stale(stale_after_s=s.stale_after_s, max_attempts=s.max_attempts, sweep=self.sweep):
             if rid in self.runs and rid not in self.active and rid not in queue:
                 queue.append(rid)
 
@@ -554,6 +658,13 @@ class SweepScheduler:
             return True
         if not self._with_status(rows, [RunStatus.RUNNING]):
             return bool(self._refill_into(queue))
+        now = time.monotonic()
+        if self._idle_since is None:
+            self._idle_since = now
+        if self.settings.idle_exit_s is not None and now - self._idle_since >= self.settings.idle_exit_s:
+            self.reporter.note(f"leaving: nothing to claim for {self.settings.idle_exit_s:g} s "
+                               "while other processes hold the sweep's remaining runs")
+            return False
         time.sleep(min(1.0, self.settings.refresh_s))
         return True
 
@@ -585,8 +696,10 @@ class SweepScheduler:
 
     def _launch(self, rid: str, slot: Slot) -> WorkerProcess | None:
         """Claim `rid` and start its worker in `slot`; None when another process holds it."""
-        if not self.db.claim(rid, host=self.host, pid=os.getpid(), device=slot.device):
+        if not self.db.claim(rid, host=self.host, pid=os.getpid(), device=slot.device,
+                             stale_after_s=self.settings.stale_after_s):
             return None
+        self._claims += 1
         run = self.runs[rid]
         row = self.db.get_run(rid)
         attempt = int(row["attempts"]) if row else 1
@@ -620,7 +733,7 @@ class SweepScheduler:
         row = self.db.get_run(wp.run_id)
         if row is None or row["status"] != RunStatus.RUNNING or int(row["attempts"]) != wp.attempt:
             return False  # settled by the worker, or re-queued as stale and claimed elsewhere
-        how = describe_exit(rc)
+        how = wp.hung or describe_exit(rc)
         if interrupted and self._preempted:
             self.db.release(wp.run_id, attempt=wp.attempt, error=f"preempted: worker {how}; re-queued")
             return False
@@ -641,6 +754,11 @@ class SweepScheduler:
         # run that another process re-queued and claimed meanwhile is left alone.
         return bool(self.db.finish(wp.run_id, RunStatus.CANCELLED, attempt=wp.attempt,
                                    error=f"worker {how} on attempt {wp.attempt}; re-queued"))
+
+
+def _gpu_ids(device: str) -> list[str]:
+    """The GPU ids of a device label ("cuda:0", "cuda:2,3"); none for "cpu"."""
+    return device.split(":", 1)[1].split(",") if device.startswith("cuda:") else []
 
 
 def describe_exit(rc: int) -> str:

@@ -1,7 +1,7 @@
-"""The SLURM backend: a sweep's unfinished runs as one job array, a task per run.
+"""The SLURM backend: a sweep's unfinished runs as one job array, a task (an agent) per run.
 
 submitit (the client Dora and Hydra's launcher use) writes the sbatch file, submits the array,
-and on the node runs `AgentTask`: task i runs its command (the worker of run i) in a process
+and on the node runs `AgentTask`: task i runs its command (an agent that claims and trains one run) in a process
 of its own. SLURM sends USR2 `signal_delay_s` before the time limit, and at preemption where
 the cluster is set to; the worker stops at the next training step and hands the run back
 without counting an attempt, and submitit requeues the task, which claims the run again and

@@ -1,5 +1,5 @@
-"""What a cluster backend's task runs: one command (an agent, or a worker for one run), with
-its output appended to the run's worker.log where there is one."""
+"""What a cluster backend's task runs: one command (an agent for one run), with its output
+appended to a log file of its own where one is given."""
 
 from __future__ import annotations
 

@@ -1,6 +1,6 @@
 """One run in its own process, and the sweep's shared preparation.
 
-    python -m sweep.execution.worker run --db URL --run-id ID --results-dir DIR [--claimed] ...
+    SGSWEEP_DB=URL python -m sweep.execution.worker run --run-id ID --results-dir DIR [--claimed] ...
     python -m sweep.execution.worker prepare --configs FILE.json --results-dir DIR [--progress]
 
 `run` claims the run (unless the parent already did: --claimed), heartbeats from a thread,
@@ -73,9 +73,8 @@ class SignalGuard:
         self.deadline_s = deadline_s
 
     def install(self) -> None:
-        signal.signal(signal.SIGTERM, self._handle)
-        signal.signal(signal.SIGINT, self._handle)
-        signal.signal(PREEMPT_SIGNAL, self._handle)
+        for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP, PREEMPT_SIGNAL):
+            signal.signal(sig, self._handle)
         signal.signal(signal.SIGALRM, self._deadline)
 
     def _handle(self, signum: int, frame: Any) -> None:  # noqa: ARG002 - signal API
@@ -117,6 +116,11 @@ class Heartbeat:
     A beat is conditional on the run still being on this worker's attempt; once it is not
     (the run went stale, was re-queued and claimed elsewhere), `lost` is set and the training
     loop stops at its next progress report instead of racing the new owner.
+
+    The progress carries two marks that the scheduler watches for a hung worker: `updated_at`
+    (a training step or an evaluation was reported) and `active_at` (the main thread's Python
+    code moved since the last beat: an evaluation or a preparation, which report nothing on the
+    way, is busy; a main thread stuck in one call, a deadlock or a dead collective, is not).
     """
 
     def __init__(self, db: Any, run_id: str, *, pid: int, interval_s: float, attempt: int | None) -> None:
@@ -131,6 +135,8 @@ class Heartbeat:
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._loop, name="heartbeat", daemon=True)
         self.failures = 0
+        self._main = threading.main_thread().ident
+        self._where: tuple[int, int, int] | None = None
 
     def update(self, **fields: Any) -> None:
         with self._lock:
@@ -141,7 +147,24 @@ class Heartbeat:
         with self._lock:
             return json.loads(json.dumps(self._progress, default=float))
 
+    def main_moved(self) -> bool:
+        """Whether the main thread stands elsewhere than at the last look: its innermost
+        Python frame's code, instruction and stack depth."""
+        frame = sys._current_frames().get(self._main)
+        where = None
+        if frame is not None:
+            depth, f = 0, frame
+            while f is not None:
+                depth, f = depth + 1, f.f_back
+            where = (id(frame.f_code), frame.f_lasti, depth)
+        moved = where != self._where
+        self._where = where
+        return moved
+
     def beat(self) -> None:
+        if self.main_moved():
+            with self._lock:
+                self._progress["active_at"] = time.time()
         try:
             ours = self.db.heartbeat(self.run_id, pid=self.pid, progress=self.snapshot(), attempt=self.attempt)
             self.failures = 0
@@ -312,6 +335,7 @@ def _train(args: argparse.Namespace, db: Any, run_dir: Path, results_dir: Path, 
         if pruning is not None and ev.split == "val" and pruning.should_stop(ev.epoch, dict(ev.metrics)):
             raise StopTraining(f"trial {args.trial} of study {args.study!r} pruned at epoch {ev.epoch}")
 
+    _say_if_restarting(db, args.run_id, run_dir)
     log(f"starting training after {time.monotonic() - started:.2f} s of worker start-up (imports, database)")
     t0 = time.monotonic()
     try:
@@ -332,6 +356,21 @@ def _train(args: argparse.Namespace, db: Any, run_dir: Path, results_dir: Path, 
     return Ending("completed", EXIT_OK, train_seconds=result.train_seconds,
                   message=f"completed {result.epochs_completed} epoch(s) in {result.train_seconds:.1f} s: "
                           f"{_fmt_metrics(result.final_metrics)}")
+
+
+def _say_if_restarting(db: Any, run_id: str, run_dir: Path) -> None:
+    """An earlier attempt evaluated epochs but this host has no checkpoint of them: the run
+    starts from scratch here (its results folder is not the one that attempt wrote to)."""
+    from model.train import CHECKPOINT_DIR
+
+    if any((run_dir / CHECKPOINT_DIR).glob("epoch-*.pt")):
+        return
+    done = db.metrics([run_id])
+    if len(done) == 0:
+        return
+    log(f"starting from scratch on {socket.gethostname()}: an earlier attempt evaluated epoch(s) up to "
+        f"{int(done['epoch'].max())}, but {run_dir / CHECKPOINT_DIR} holds no checkpoint here. To resume "
+        "on another machine, the results folder must be on a filesystem that every machine shares.")
 
 
 def _failure(exc: Exception, epoch: int | None) -> Ending:
@@ -408,7 +447,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m sweep.execution.worker", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
     r = sub.add_parser("run", help="train one run of the results database")
-    r.add_argument("--db", default=None, help=f"SQLAlchemy URL of the results database (default: ${DB_ENV})")
+    r.add_argument("--db", default=None, help=f"SQLAlchemy URL of the results database (default: ${DB_ENV}; "
+                   "a URL with a password belongs there, not on a command line)")
     r.add_argument("--run-id", required=True)
     r.add_argument("--results-dir", default="results")
     r.add_argument("--claimed", action="store_true", help="the caller already claimed the run")
@@ -426,7 +466,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--results-dir", default="results")
     p.add_argument("--progress", action=argparse.BooleanOptionalAction, default=True,
                    help="progress bars on a terminal")
-    p.add_argument("--db", default=None, help="record the progress in this results database (with --sweep)")
+    p.add_argument("--db", default=None, help=f"record the progress in this results database (with --sweep; "
+                   f"default: ${DB_ENV} where --sweep is given)")
     p.add_argument("--sweep", default=None, help="the sweep whose preparation this is")
     p.add_argument("--progress-lines", action=argparse.BooleanOptionalAction, default=False,
                    help="a plain progress line about every tenth of a stage or 30 s")
@@ -439,8 +480,12 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.command == "run" and (args.trial is None) != (args.study is None):
         parser.error("--study and --trial go together")
-    if args.command == "run" and not args.db:
-        args.db = os.environ.get(DB_ENV) or parser.error(f"--db or ${DB_ENV} names the results database")
+    if args.command == "run":
+        args.db = args.db or os.environ.get(DB_ENV)
+        if not args.db:
+            parser.error(f"the results database: give --db URL or set ${DB_ENV}")
+    if args.command == "prepare" and args.sweep is not None and not args.db:
+        args.db = os.environ.get(DB_ENV) or None
     if args.command == "run":
         return run_worker(args, started)
     return prepare_all(args)

@@ -1,0 +1,96 @@
+"""The agent: what `sweep run` and `sweep agent` hand the scheduler, from a grid or from the
+database alone.
+
+An agent claims its sweep's claimable runs and trains them on this machine's slots. Any
+number of agents on any number of machines share one sweep through its database: each claim
+is one conditional UPDATE, so every run is trained once, and an agent that dies leaves runs
+that go stale and are re-queued for the others. `sweep agent --sweep NAME` needs nothing but
+the database (the runs' configurations and the sweep's executor settings are stored there),
+which is what a SLURM array task or a Ray task runs: `sweep agent --sweep NAME --max-runs 1`.
+"""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from model.errors import InputError
+from sweep.execution.scheduler import PlannedRun, SweepSettings
+
+if TYPE_CHECKING:
+    from sweep.db import ResultsDB
+    from sweep.grid import ExecutorSettings, RunSpec
+
+
+@dataclass(frozen=True)
+class AgentOptions:
+    """The command line's part of an agent's settings (None: the grid's or the default)."""
+
+    results_dir: Path
+    db_url: str
+    jobs: int | None = None
+    gpus_per_run: int | None = None
+    max_runs: int | None = None
+    idle_exit_s: float | None = None
+    retry_failed: bool = False
+    retry_diverged: bool = False
+    progress: bool = False
+    progress_lines: bool = False
+    launch: str = "fork"
+
+
+def planned_from_specs(runs: Sequence["RunSpec"]) -> list[PlannedRun]:
+    return [PlannedRun(id=r.id, config=r.config, seed=r.seed,
+                       labels=tuple(f"{m.table}: {m.row_label}" for m in r.memberships)) for r in runs]
+
+
+def planned_from_database(db: "ResultsDB", sweep: str) -> tuple["ExecutorSettings", list[PlannedRun]]:
+    """The sweep's executor settings and runs as they were registered; InputError when the
+    database does not hold the sweep."""
+    from sweep.grid import ExecutorSettings
+
+    spec = db.sweep_spec(sweep)
+    if spec is None:
+        known = ", ".join(sorted(db.sweeps()["name"])) or "none"
+        raise InputError(f"sweep {sweep!r} is not in the results database (it holds: {known}); "
+                         "`sweep run GRID` or `sweep agent GRID` registers it")
+    executor = ExecutorSettings.from_dict(spec.get("executor") or {})
+    table_order = [t.get("name") for t in spec.get("tables", [])]
+    runs = [PlannedRun(id=r["id"], config=r["config"], seed=r["seed"], labels=tuple(r["labels"]))
+            for r in db.sweep_runs(sweep, table_order=table_order)]
+    return executor, runs
+
+
+def settings_for(executor: "ExecutorSettings", options: AgentOptions) -> SweepSettings:
+    """The scheduler's settings: the grid's executor block, under the command line's options."""
+    return SweepSettings(
+        results_dir=options.results_dir.resolve(),
+        db_url=options.db_url,
+        jobs=options.jobs if options.jobs is not None else executor.jobs,
+        runs_per_gpu=executor.runs_per_gpu,
+        gpus_per_run=options.gpus_per_run if options.gpus_per_run is not None else executor.gpus_per_run,
+        stale_after_s=executor.stale_after_s,
+        max_attempts=executor.max_attempts,
+        heartbeat_s=executor.heartbeat_interval_s,
+        hang_after_s=executor.hang_after_s,
+        max_runs=options.max_runs,
+        idle_exit_s=options.idle_exit_s,
+        retry_failed=options.retry_failed,
+        retry_diverged=options.retry_diverged,
+        progress=options.progress,
+        progress_lines=options.progress_lines,
+        launch=options.launch,
+    )
+
+
+def progress_wanted(quiet: bool, json_out: bool) -> bool:
+    """Progress bars: on a terminal, unless quiet or the output is JSON."""
+    return not quiet and not json_out and sys.stderr.isatty()
+
+
+def lines_wanted(quiet: bool, json_out: bool) -> bool:
+    """Plain progress lines instead, where no bars are shown (a log), unless quiet."""
+    return not quiet and not progress_wanted(quiet, json_out)
