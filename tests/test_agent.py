@@ -100,15 +100,17 @@ def test_idle_exit_leaves_while_another_process_holds_the_rest(tmp_path: Path) -
     held = fs.ids[0]
     stop = threading.Event()
     _hold(fs, held, host="elsewhere", device="cpu", stop=stop)
+    notes: list[str] = []
     try:
-        t0 = time.monotonic()
-        outcome = fs.scheduler(jobs=2, idle_exit_s=1.0).run()
-        waited = time.monotonic() - t0
+        sched = fs.scheduler(jobs=2, idle_exit_s=1.0)
+        sched.reporter.note = notes.append
+        outcome = sched.run()  # without --idle-exit it would wait for the held run to end
     finally:
         stop.set()
     assert sorted(outcome.trained) == sorted(fs.ids[1:])
     assert fs.db.statuses([held]) == {held: "running"}
-    assert waited < 30 and outcome.agent_exit_code == 0
+    assert any(n.startswith("leaving: nothing to claim for 1 s") for n in notes)
+    assert outcome.agent_exit_code == 0
 
 
 def test_a_gpu_held_by_a_live_run_on_this_host_is_not_given_to_a_slot(tmp_path: Path) -> None:
