@@ -1,140 +1,277 @@
-"""Results-database timings: expansion, registration, concurrent state changes, reading at scale.
+"""The results database at scale, on SQLite and PostgreSQL: planning, status, claims, load.
 
-    python benchmarks/bench_sweepdb.py [--settings 1000] [--seeds 3] [--epochs 6] [--workers 4]
-                                       [--ops 200] [--db sqlite:///results/bench-sweepdb.db]
+    python benchmarks/bench_sweepdb.py [--runs 10000] [--agents 8] [--claims 2000]
+                                       [--backends sqlite,postgresql] [--epochs 6] [--load-s 20]
 
-Prints the machine, then: the time to expand a grid of --settings x --seeds runs and register
-it (and to register it again, which adds nothing); the throughput of --workers processes each
-doing --ops claim + heartbeat + record_evaluation + finish cycles concurrently (and whether any
-raised); the time to record --epochs evaluations of 10 metrics for every run; and the time
-pandas takes to read runs, memberships and metrics back. The database is recreated each time.
+Prints the machine, then per backend (PostgreSQL: SGSWEEP_TEST_POSTGRES_URL's server, else a
+throwaway one started as the tests start theirs):
+- planning a grid of about --runs runs: load + expand in this process, and the wall time of
+  `sweep run GRID --dry-run --json` (a new interpreter, as a person types it);
+- registering it, and registering it again (which adds nothing);
+- `sweep status --sweep NAME` and `sweep status --sweep NAME --json` (wall, new interpreters)
+  and the same status computed and rendered in this process, on the fresh sweep and again
+  with --claims runs finished and --agents running;
+- claims per second with --agents processes racing `claim_next` + `finish` over --claims runs,
+  and whether every run was claimed exactly once;
+- the scheduler's own database load per running run: statements per second issued by a
+  SweepScheduler holding --agents running runs (workers that only sleep) over --load-s s;
+- record_evaluation throughput and the DataFrame reads the report makes.
+Each backend gets a new, empty database.
 """
 
 from __future__ import annotations
 
 import argparse
+import io
+import math
 import multiprocessing as mp
 import os
 import platform
 import random
+import subprocess
 import sys
+import tempfile
+import threading
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "tests"))  # the throwaway PostgreSQL server of the tests
 
 from machine_info import cpu_model  # noqa: E402
 
-from sweep.db import ResultsDB, sqlite_file  # noqa: E402
-from sweep.grid import expand, load_grid_text  # noqa: E402
+from sweep.db import ResultsDB  # noqa: E402
+from sweep.grid import expand, load_grid  # noqa: E402
 
-METRICS = [f"{n}_{h}" for n in ("l2", "collision") for h in ("1s", "2s", "3s", "avg")] + ["loss", "loss_sg"]
+METRICS = {f"{n}_{h}": 0.0 for n in ("l2", "collision") for h in ("1s", "2s", "3s", "avg")} | {"loss": 0.0}
+SWEEP = "bench"
 
 
-def grid_text(settings: int, seeds: int) -> str:
-    values = ", ".join(f"{(i + 1) / settings:.6f}" for i in range(settings - 1))
+def grid_text(runs: int) -> str:
+    """One baseline row and an a x b grid of lambda values: about `runs` runs, one seed."""
+    a = max(1, int(math.sqrt(runs - 1)))
+    b = max(1, (runs - 1) // a)
+    sg = ", ".join(f"{(i + 1) / a:.5f}" for i in range(a))
+    temp = ", ".join(f"{(i + 1) / b:.5f}" for i in range(b))
     return f"""\
-name: bench
-seeds: {{count: {seeds}}}
+name: {SWEEP}
+seeds: {{count: 1}}
 baseline: LAW
 tables:
   main:
     include:
       - {{label: LAW, target: none}}
   sweep:
-    label: "sg={{lambda_sg}}"
+    label: "sg={{lambda_sg}} temp={{lambda_temp}}"
     grid:
       target: [scene_graph]
-      lambda_sg: [{values}]
+      lambda_sg: [{sg}]
+      lambda_temp: [{temp}]
 """
 
 
-def cycle(url: str, ids: list[str], ops: int, seed: int) -> tuple[int, int, str | None]:
-    """ops claim/heartbeat/record/finish attempts on random runs: (claims won, writes, error)."""
-    rng = random.Random(seed)
-    db = ResultsDB(url)
-    won = writes = 0
+def cli(args: list[str], url: str, cwd: Path) -> tuple[float, int, int]:
+    """Wall seconds, exit status and stdout bytes of `sweep ARGS` in a new interpreter."""
+    t = time.perf_counter()
+    out = subprocess.run([sys.executable, "-m", "sweep.cli", *args], capture_output=True, cwd=cwd,
+                         env={**os.environ, "SGSWEEP_DB": url}, timeout=600)
+    return time.perf_counter() - t, out.returncode, len(out.stdout)
+
+
+def in_process_status(db: ResultsDB) -> tuple[float, float]:
+    from rich.console import Console
+
+    from sweep.status import compute_status, render_status
+
+    t = time.perf_counter()
+    st = compute_status(db, SWEEP)
+    t1 = time.perf_counter()
+    render_status(st, Console(file=io.StringIO(), width=120))
+    return t1 - t, time.perf_counter() - t1
+
+
+def agent(url: str, quota: int, ready: mp.Queue, go: mp.Event, out: mp.Queue) -> None:
+    """Claim and finish runs of the sweep until `quota` are done or none is left (from `go`)."""
+    db = ResultsDB(url, migrate=False)
+    db.run_states(ids=[])  # connected and warm before the clock starts
+    claimed: list[str] = []
+    error = None
+    ready.put(os.getpid())
+    go.wait()
+    t = time.perf_counter()
     try:
-        for _ in range(ops):
-            rid = rng.choice(ids)
-            writes += 1
-            if not db.claim(rid, host="bench", pid=os.getpid(), device="cpu"):
-                continue
-            won += 1
-            db.heartbeat(rid, pid=os.getpid(), progress={"epoch": 1})
-            db.record_evaluation(rid, "val", 1, {k: rng.random() for k in METRICS})
-            db.finish(rid, "cancelled")
-            writes += 3
-    except Exception as exc:  # reported, not raised: the point is to see whether any occur
-        return won, writes, f"{type(exc).__name__}: {exc}"
+        while len(claimed) < quota:
+            rid = db.claim_next(SWEEP, host="bench", pid=os.getpid(), device="cpu")
+            if rid is None:
+                break
+            claimed.append(rid)
+            db.finish(rid, "completed", train_seconds=1.0)
+    except Exception as exc:  # reported, not raised: whether any occur is the point
+        error = f"{type(exc).__name__}: {exc}"
     finally:
         db.close()
-    return won, writes, None
+    out.put((claimed, error, time.perf_counter() - t))
+
+
+def race(url: str, agents: int, claims: int) -> None:
+    ctx = mp.get_context("spawn")
+    out: mp.Queue = ctx.Queue()
+    ready: mp.Queue = ctx.Queue()
+    go = ctx.Event()
+    quota = math.ceil(claims / agents)
+    procs = [ctx.Process(target=agent, args=(url, quota, ready, go, out)) for _ in range(agents)]
+    for p in procs:
+        p.start()
+    for _ in procs:
+        ready.get(timeout=600)
+    go.set()
+    results = [out.get(timeout=1200) for _ in procs]
+    wall = max(r[2] for r in results)
+    for p in procs:
+        p.join()
+    ids = [rid for claimed, _, _ in results for rid in claimed]
+    errors = [e for _, e, _ in results if e]
+    db = ResultsDB(url, migrate=False)
+    attempts = {r["id"]: r["attempts"] for r in db.run_states(ids=ids)}
+    db.close()
+    once = len(ids) == len(set(ids)) and all(a == 1 for a in attempts.values())
+    print(f"  claims: {agents} agents racing claim_next + finish: {len(ids)} runs in {wall:.2f} s "
+          f"({len(ids) / wall:.0f} claims/s), each claimed once: {once}, errors: {errors or 'none'}")
+
+
+def scheduler_load(url: str, planned: list, workers: int, seconds: float, results_dir: Path) -> None:
+    """Statements per second of a scheduler's own engine while `workers` runs are running."""
+    from rich.console import Console
+    from sqlalchemy import event
+
+    from sweep.execution.scheduler import SweepScheduler, SweepSettings
+    from sweep.live import PlainReporter
+
+    db = ResultsDB(url, migrate=False)
+    count = {"n": 0, "on": False}
+
+    @event.listens_for(db.engine, "before_cursor_execute")
+    def _count(*_args):
+        if count["on"]:
+            count["n"] += 1
+
+    settings = SweepSettings(results_dir=results_dir, db_url=url, jobs=workers, progress=False, launch="exec")
+    sleeper = [sys.executable, "-c", f"import time; time.sleep({seconds + 60})"]
+    scheduler = SweepScheduler(db, SWEEP, planned, settings,
+                               PlainReporter(Console(file=io.StringIO()), stale_after_s=settings.stale_after_s),
+                               gpus=[], worker_argv=lambda run, slot, attempt: sleeper,
+                               prepare_argv=lambda path: [sys.executable, "-c", "pass"], install_signal_handlers=False)
+    thread = threading.Thread(target=scheduler.run, daemon=True)
+    thread.start()
+    deadline = time.monotonic() + 300
+    while len(scheduler.active) < workers and time.monotonic() < deadline:
+        time.sleep(0.2)
+    time.sleep(2.0)  # past the launch burst
+    count["on"] = True
+    time.sleep(seconds)
+    count["on"] = False
+    running = len(scheduler.active)
+    scheduler.request_stop()
+    thread.join(timeout=120)
+    db.close()
+    rate = count["n"] / seconds
+    print(f"  scheduler load: {count['n']} statements in {seconds:.0f} s with {running} running runs of a "
+          f"{len(planned)}-run sweep: {rate:.1f}/s, {rate / max(1, running):.2f}/s per running run "
+          f"(each worker adds its own heartbeat: 1 UPDATE per {settings.heartbeat_s:g} s)")
+
+
+def bench(url: str, grid: Path, args: argparse.Namespace, work: Path) -> None:
+    print(f"database: {url.split('@')[-1] if '@' in url else url}")
+    t, rc, size = cli(["run", str(grid), "--dry-run", "--json", "--db", url], url, work)
+    print(f"  plan: `sweep run GRID --dry-run --json`: {t:.2f} s wall (exit {rc}, {size / 1e6:.1f} MB of JSON)")
+
+    spec = load_grid(grid)
+    runs = expand(spec)
+    t = time.perf_counter()
+    db = ResultsDB(url)
+    print(f"  open (create + migrate): {time.perf_counter() - t:.2f} s")
+    t = time.perf_counter()
+    db.register_sweep(spec, runs)
+    print(f"  register {len(runs)} runs: {time.perf_counter() - t:.2f} s")
+    t = time.perf_counter()
+    db.register_sweep(spec, runs)
+    print(f"  register again (nothing new): {time.perf_counter() - t:.2f} s")
+
+    def status(when: str) -> None:
+        compute, render = in_process_status(db)
+        wall, rc, _ = cli(["status", "--sweep", SWEEP], url, work)
+        wall_json, rc_json, size = cli(["status", "--sweep", SWEEP, "--json"], url, work)
+        print(f"  status ({when}): `sweep status --sweep NAME` {wall:.2f} s wall (exit {rc}), --json {wall_json:.2f} s "
+              f"({size / 1e6:.1f} MB); in this process: compute {compute:.2f} s + render {render:.2f} s")
+
+    status("all pending")
+    race(url, args.agents, args.claims)
+    ids = [r.id for r in runs]
+    status(f"{args.claims} completed")
+
+    planned_ids = set(db.claimable(SWEEP, limit=len(ids)))
+    from sweep.execution.agent import planned_from_specs
+
+    planned = [p for p in planned_from_specs(runs) if p.id in planned_ids]
+    scheduler_load(url, planned, args.agents, args.load_s, work / "results")
+    status(f"{args.claims} completed, {args.agents} running (stopped since: cancelled)")
+
+    rng = random.Random(0)
+    some = ids[: min(len(ids), 2000)]
+    t = time.perf_counter()
+    for rid in some:
+        for epoch in range(1, args.epochs + 1):
+            db.record_evaluation(rid, "val", epoch, {k: rng.random() for k in METRICS})
+    el = time.perf_counter() - t
+    print(f"  record_evaluation: {len(some) * args.epochs} evaluations in {el:.2f} s "
+          f"({len(some) * args.epochs / el:.0f}/s, one process)")
+    for name, fn in (("runs(sweep)", lambda: db.runs(SWEEP)), ("memberships(sweep)", lambda: db.memberships(SWEEP)),
+                     ("metrics()", lambda: db.metrics()), ("metrics_wide()", lambda: db.metrics_wide())):
+        t = time.perf_counter()
+        df = fn()
+        print(f"  {name}: {len(df)} rows in {time.perf_counter() - t:.2f} s")
+    db.close()
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--settings", type=int, default=1000)
-    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--runs", type=int, default=10_000)
+    ap.add_argument("--agents", type=int, default=8)
+    ap.add_argument("--claims", type=int, default=2000)
+    ap.add_argument("--backends", default="sqlite,postgresql")
     ap.add_argument("--epochs", type=int, default=6)
-    ap.add_argument("--workers", type=int, default=4)
-    ap.add_argument("--ops", type=int, default=200)
-    ap.add_argument("--db", default="sqlite:///results/bench-sweepdb.db")
+    ap.add_argument("--load-s", type=float, default=20.0)
     args = ap.parse_args()
 
-    path = sqlite_file(args.db)
-    if path is not None:
-        for suffix in ("", "-wal", "-shm", ".lock"):
-            Path(str(path) + suffix).unlink(missing_ok=True)
-
     print(f"machine: {cpu_model()}, nproc={os.cpu_count()}, python {platform.python_version()}")
-    print(f"database: {args.db}")
-
-    t = time.perf_counter()
-    spec = load_grid_text(grid_text(args.settings, args.seeds))
-    runs = expand(spec)
-    print(f"load + expand: {len(runs)} runs in {time.perf_counter() - t:.2f} s")
-
-    t = time.perf_counter()
-    db = ResultsDB(args.db)
-    print(f"open (create + migrate): {time.perf_counter() - t:.2f} s")
-    t = time.perf_counter()
-    db.register_sweep(spec, runs)
-    print(f"register: {time.perf_counter() - t:.2f} s")
-    t = time.perf_counter()
-    db.register_sweep(spec, runs)
-    print(f"register again (nothing new): {time.perf_counter() - t:.2f} s")
-
-    ids = [r.id for r in runs]
-    t = time.perf_counter()
-    with mp.get_context("fork").Pool(args.workers) as pool:
-        results = pool.starmap(cycle, [(args.db, ids, args.ops, s) for s in range(args.workers)])
-    wall = time.perf_counter() - t
-    writes = sum(r[1] for r in results)
-    errors = [r[2] for r in results if r[2]]
-    print(f"{args.workers} processes x {args.ops} claim cycles: {sum(r[0] for r in results)} claims won, "
-          f"{writes} write transactions in {wall:.2f} s ({writes / wall:.0f}/s), errors: {errors or 'none'}")
-
-    rng = random.Random(0)
-    t = time.perf_counter()
-    for rid in ids:
-        for epoch in range(1, args.epochs + 1):
-            db.record_evaluation(rid, "val", epoch, {k: rng.random() for k in METRICS})
-    n_rows = len(ids) * args.epochs * len(METRICS)
-    el = time.perf_counter() - t
-    print(f"record_evaluation: {len(ids) * args.epochs} evaluations ({n_rows} rows) in {el:.2f} s "
-          f"({len(ids) * args.epochs / el:.0f} evaluations/s, one process)")
-
-    for name, fn in (("runs(sweep)", lambda: db.runs("bench")), ("memberships(sweep)", lambda: db.memberships("bench")),
-                     ("metrics()", lambda: db.metrics()), ("metrics(completed ids)", lambda: db.metrics(ids)),
-                     ("metrics_wide()", lambda: db.metrics_wide())):
+    with tempfile.TemporaryDirectory(prefix="bench-sweepdb-") as tmp:
+        work = Path(tmp)
+        grid = work / "grid.yaml"
+        grid.write_text(grid_text(args.runs))
         t = time.perf_counter()
-        df = fn()
-        print(f"{name}: {len(df)} rows in {time.perf_counter() - t:.2f} s")
-    with db.engine.connect() as conn:
-        print(f"integrity_check: {conn.exec_driver_sql('PRAGMA integrity_check').scalar()}"
-              if db.engine.dialect.name == "sqlite" else "")
-    db.close()
+        spec = load_grid(grid)
+        t1 = time.perf_counter()
+        runs = expand(spec)
+        t2 = time.perf_counter()
+        print(f"plan in this process: load + validate {t1 - t:.2f} s, expand {t2 - t1:.2f} s: {len(runs)} runs")
+        for backend in [b.strip() for b in args.backends.split(",") if b.strip()]:
+            if backend == "sqlite":
+                bench(f"sqlite:///{work / 'bench.db'}", grid, args, work)
+            elif backend == "postgresql":
+                from pg_server import ServerUnavailable, start_server
+
+                try:
+                    server = start_server()
+                except ServerUnavailable as exc:
+                    print(f"database: postgresql: not measured ({exc})")
+                    continue
+                try:
+                    bench(server.new_database("bench"), grid, args, work)
+                finally:
+                    server.stop()
+            else:
+                raise SystemExit(f"--backends: {backend!r} is not sqlite or postgresql")
 
 
 if __name__ == "__main__":

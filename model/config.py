@@ -147,7 +147,7 @@ class RunConfig:
         return _from_dict(cls, d, "")
 
     def to_dict(self) -> dict[str, Any]:
-        return _to_plain(dataclasses.asdict(self))
+        return _to_plain(self)
 
     def validate(self) -> "RunConfig":
         if self.lambda_sg < 0 or self.lambda_temp < 0:
@@ -172,12 +172,27 @@ def uses_alignment(target: str, lambda_sg: float, lambda_temp: float) -> bool:
     return target != "none" and (lambda_sg != 0 or lambda_temp != 0)
 
 
+@functools.cache
+def _field_names(cls: type) -> tuple[str, ...]:
+    return tuple(f.name for f in fields(cls))
+
+
 def _to_plain(value: Any) -> Any:
+    """Dataclasses as dicts, tuples as lists. Not dataclasses.asdict, which deep-copies every
+    leaf: a configuration's leaves are immutable scalars, and a 10,000-run grid converts
+    10,000 configurations."""
+    # Scalars are kept inline rather than through a call each: a configuration is mostly scalars.
+    if hasattr(type(value), "__dataclass_fields__"):
+        return {name: v if type(v := getattr(value, name)) in _SCALARS else _to_plain(v)
+                for name in _field_names(type(value))}
     if isinstance(value, dict):
-        return {k: _to_plain(v) for k, v in value.items()}
+        return {k: v if type(v) in _SCALARS else _to_plain(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
-        return [_to_plain(v) for v in value]
+        return [v if type(v) in _SCALARS else _to_plain(v) for v in value]
     return value
+
+
+_SCALARS = frozenset({int, float, str, bool, type(None)})
 
 
 @functools.cache
@@ -190,16 +205,16 @@ def _from_dict(cls: type, d: dict[str, Any], where: str) -> Any:
     if not isinstance(d, dict):
         raise InputError(f"{where or 'config'}: expected a mapping, got {type(d).__name__}")
     hints = _type_hints(cls)
-    known = {f.name for f in fields(cls)}
-    unknown = sorted(set(d) - known)
+    names = _field_names(cls)
+    unknown = sorted(set(d) - set(names))
     if unknown:
-        raise InputError(f"unknown key {where + '.' if where else ''}{unknown[0]} (known: {', '.join(sorted(known))})")
+        raise InputError(f"unknown key {where + '.' if where else ''}{unknown[0]} (known: {', '.join(sorted(names))})")
     kwargs: dict[str, Any] = {}
-    for f in fields(cls):
-        if f.name not in d:
+    for name in names:
+        if name not in d:
             continue
-        key = f"{where}.{f.name}" if where else f.name
-        kwargs[f.name] = _coerce(hints[f.name], d[f.name], key)
+        key = f"{where}.{name}" if where else name
+        kwargs[name] = _coerce(hints[name], d[name], key)
     return cls(**kwargs)
 
 

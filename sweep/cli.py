@@ -327,10 +327,12 @@ def _dry_run(spec: Any, runs: list, url: str, json_out: bool) -> None:
     from sweep.grid import dry_run as dry_run_rows
 
     # A dry run reads the database when there is one and never creates it.
-    statuses = _statuses(open_db(url, create=False)) if database_exists(url) else {}
+    statuses = open_db(url, create=False).statuses() if database_exists(url) else {}
     rows = dry_run_rows(runs, statuses)
     if json_out:
-        print(json.dumps(rows, indent=2))
+        # One run per line: readable, and written by json's C encoder (indent= is pure Python,
+        # several seconds for 10,000 runs).
+        sys.stdout.write("[\n" + ",\n".join(json.dumps(r, allow_nan=False) for r in rows) + "\n]\n")
         return
     from rich.table import Table
 
@@ -431,12 +433,15 @@ def status(
             _render_overview(choice.overview, Console(highlight=False))
         return
     name, spec = choice.name, choice.spec
-    st = compute_status(
-        database, name,
-        stale_after_s=spec.executor.stale_after_s if spec else DEFAULT_STALE_AFTER_S,
-        table_order=[t.name for t in spec.tables] if spec else None,
-        slots=(spec.executor.jobs if spec else None),
-    )
+    if spec is not None:
+        stale, order, slots = spec.executor.stale_after_s, [t.name for t in spec.tables], spec.executor.jobs
+    else:  # the sweep as it was registered
+        stored = database.sweep_spec(name) or {}
+        executor = stored.get("executor") or {}
+        stale = executor.get("stale_after_s") or DEFAULT_STALE_AFTER_S
+        order = [t.get("name") for t in stored.get("tables", [])] or None
+        slots = executor.get("jobs")
+    st = compute_status(database, name, stale_after_s=stale, table_order=order, slots=slots)
     if st.runs_total == 0:
         raise fail(f"sweep {name!r} has no runs in the database (run `sweep run` first)", code=1)
     if json_out:

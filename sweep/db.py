@@ -27,7 +27,6 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-import pandas as pd
 from filelock import FileLock
 from sqlalchemy import (
     CheckConstraint,
@@ -49,15 +48,18 @@ from sqlalchemy import (
     update,
 )
 from sqlalchemy.engine import Connection, Engine, make_url
+from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.ext.compiler import compiles
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
 from sqlalchemy.pool import StaticPool
 from sqlalchemy.sql.functions import FunctionElement
 
-from sweep.grid import canonical_json
 from sweep.states import CLAIMABLE, FINISH_STATUSES, RUN_STATUSES, RunStatus
 
+# pandas is imported by the methods that return a DataFrame: claims, heartbeats and `sweep
+# status` need none, and its import costs a good part of a second in every worker and command.
 if TYPE_CHECKING:
+    import pandas as pd
     from sweep.grid import RunSpec, SweepSpec
 
 DEFAULT_URL = "sqlite:///results/results.db"
@@ -70,6 +72,10 @@ MIGRATIONS_DIR = Path(__file__).resolve().parent / "migrations"
 # database whose `alembic_version` holds another schema's revision.
 VERSION_TABLE = "sgsweep_alembic_version"
 LEGACY_VERSION_TABLE = "alembic_version"  # where databases made before the rename hold ours
+# The newest migration's revision (a test holds it to Alembic's head). A database already there
+# opens with one SELECT instead of Alembic, whose import alone costs every command and worker
+# about half a second.
+SCHEMA_HEAD = "0003"
 _CHUNK = 500  # ids per IN (...) list, far below every backend's parameter limit
 # PostgreSQL advisory lock keys (transaction-scoped): migrations, and registrations, which
 # would otherwise take row locks in an order that can deadlock two overlapping ones.
@@ -294,6 +300,8 @@ def _chunks(ids: Sequence[str]) -> Iterator[Sequence[str]]:
 
 def _insert_new_runs(conn: Connection, runs: Sequence["RunSpec"], now: dt.datetime) -> None:
     """Insert the runs the database lacks; an existing id must hold the same configuration."""
+    from sweep.grid import canonical_json  # here: readers and claimers never load the grid code
+
     by_id = {r.id: r for r in runs}
     known: dict[str, str] = {}
     for chunk in _chunks(list(by_id)):
@@ -493,6 +501,8 @@ class ResultsDB:
         BEGIN IMMEDIATE transaction; PostgreSQL: a transaction-scoped advisory lock.
         The second opener finds the schema at head and does nothing.
         """
+        if self._at_head():
+            return
         from alembic import command
 
         path = sqlite_file(self.url)
@@ -508,6 +518,15 @@ class ResultsDB:
         finally:
             if lock is not None:
                 lock.release()
+
+    def _at_head(self) -> bool:
+        """Whether the schema's recorded revision is SCHEMA_HEAD (False also when there is no
+        version table yet, or it cannot be read: the full upgrade then decides)."""
+        try:
+            with self._read() as conn:
+                return list(conn.exec_driver_sql(f"SELECT version_num FROM {VERSION_TABLE}").scalars()) == [SCHEMA_HEAD]
+        except SQLAlchemyError:
+            return False
 
     def current_revision(self) -> str | None:
         from alembic.runtime.migration import MigrationContext
@@ -786,6 +805,8 @@ class ResultsDB:
 
     def runs(self, sweep: str | None = None) -> pd.DataFrame:
         """The runs table (of one sweep: the runs its tables use), ordered by seed then id."""
+        import pandas as pd
+
         q = select(Run.__table__)
         if sweep is not None:
             q = q.where(Run.id.in_(select(Membership.run_id).where(Membership.sweep == sweep)))
@@ -794,6 +815,8 @@ class ResultsDB:
 
     def runs_by_id(self, run_ids: Iterable[str]) -> pd.DataFrame:
         """The runs table's rows of `run_ids` (those that exist), ordered by seed then id."""
+        import pandas as pd
+
         ids = list(run_ids)
         q = select(Run.__table__).order_by(Run.seed, Run.id)
         with self._read() as conn:
@@ -801,6 +824,42 @@ class ResultsDB:
         if not frames:
             return pd.DataFrame(columns=[c.name for c in Run.__table__.columns])
         return pd.concat(frames, ignore_index=True)
+
+    def run_states(self, sweep: str | None = None, *, ids: Iterable[str] | None = None) -> list[dict[str, Any]]:
+        """The runs table's rows without their configurations (what `sweep status` and a
+        scheduler's refresh read: states, claims, heartbeats, progress) as plain dicts, of one
+        sweep or of `ids`, ordered by seed then id. No DataFrame: at 10,000 runs pandas costs
+        more than the query."""
+        cols = [c for c in Run.__table__.columns if c.name != "config_json"]
+        q = select(*cols).order_by(Run.seed, Run.id)
+        with self._read() as conn:
+            if ids is None:
+                if sweep is not None:
+                    q = q.where(Run.id.in_(select(Membership.run_id).where(Membership.sweep == sweep)))
+                return [dict(r) for r in conn.execute(q).mappings()]
+            out: list[dict[str, Any]] = []
+            for chunk in _chunks(list(ids)):
+                out.extend(dict(r) for r in conn.execute(q.where(Run.id.in_(chunk))).mappings())
+        out.sort(key=lambda r: (r["seed"] is None, r["seed"] or 0, r["id"]))
+        return out
+
+    def membership_states(self, sweep: str) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+        """The sweep's memberships (as memberships(sweep) lists them) and its runs' states (as
+        run_states(sweep)), as plain dicts, from one query: what `sweep status` reads."""
+        runs = [c for c in Run.__table__.columns if c.name != "config_json"]
+        q = (select(Membership.table_name, Membership.row_label, Membership.row_index, Membership.row_group, *runs)
+             .join(Run, Run.id == Membership.run_id).where(Membership.sweep == sweep)
+             .order_by(Membership.table_name, Membership.row_index, Run.seed))
+        members: list[dict[str, Any]] = []
+        states: dict[str, dict[str, Any]] = {}
+        with self._read() as conn:
+            for r in conn.execute(q).mappings():
+                members.append({"table_name": r["table_name"], "row_label": r["row_label"], "row_index": r["row_index"],
+                                "row_group": r["row_group"], "run_id": r["id"], "seed": r["seed"], "status": r["status"]})
+                if r["id"] not in states:
+                    states[r["id"]] = {c.name: r[c.name] for c in runs}
+        ordered = sorted(states.values(), key=lambda s: (s["seed"] is None, s["seed"] or 0, s["id"]))
+        return members, ordered
 
     def statuses(self, run_ids: Iterable[str] | None = None) -> dict[str, str]:
         with self._read() as conn:
@@ -817,6 +876,8 @@ class ResultsDB:
         return dict(row) if row is not None else None
 
     def sweeps(self) -> pd.DataFrame:
+        import pandas as pd
+
         with self._read() as conn:
             return pd.read_sql(select(Sweep.__table__).order_by(Sweep.name), conn)
 
@@ -871,17 +932,24 @@ class ResultsDB:
     def memberships(self, sweep: str) -> pd.DataFrame:
         """The sweep's (table_name, row_label, row_index, row_group, run_id) rows, with each run's
         seed and status, in table row order."""
-        q = (
+        import pandas as pd
+
+        with self._read() as conn:
+            return pd.read_sql(self._memberships_query(sweep), conn)
+
+    @staticmethod
+    def _memberships_query(sweep: str) -> Any:
+        return (
             select(Membership.__table__, Run.seed, Run.status)
             .join(Run, Run.id == Membership.run_id)
             .where(Membership.sweep == sweep)
             .order_by(Membership.table_name, Membership.row_index, Run.seed)
         )
-        with self._read() as conn:
-            return pd.read_sql(q, conn)
 
     def metrics(self, run_ids: Iterable[str] | None = None) -> pd.DataFrame:
         """Long form: run_id, split, epoch, name, horizon, value."""
+        import pandas as pd
+
         q = select(Metric.__table__).order_by(Metric.run_id, Metric.split, Metric.epoch, Metric.name, Metric.horizon)
         with self._read() as conn:
             if run_ids is None:
@@ -894,6 +962,8 @@ class ResultsDB:
 
     def metrics_wide(self, run_ids: Iterable[str] | None = None) -> pd.DataFrame:
         """One row per (run_id, split, epoch), one column per metric key (l2_1s, ..., loss names)."""
+        import pandas as pd
+
         long = self.metrics(run_ids)
         if len(long) == 0:
             return pd.DataFrame(columns=["run_id", "split", "epoch"])

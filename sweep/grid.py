@@ -12,8 +12,9 @@ the same experiment is one run however often it appears, in this sweep or in any
 
 from __future__ import annotations
 
-import copy
+import dataclasses
 import difflib
+import functools
 import hashlib
 import itertools
 import json
@@ -703,6 +704,11 @@ class RowSpec:
     config: dict[str, Any]  # canonical configuration for seed 0 (`seed` replaced per run)
     line: int | None
 
+    @functools.cached_property
+    def setting_id(self) -> str:
+        """The run id of `config` as it stands: one id per distinct setting of the sweep."""
+        return run_id_for(self.config)
+
 
 @dataclass(frozen=True)
 class TableSpec:
@@ -782,7 +788,7 @@ class SweepSpec:
                     "layout": t.layout,
                     "rows": [
                         {"index": r.index, "label": r.label, "group": r.group,
-                         "settings": r.settings, "setting_id": run_id_for(r.config)}
+                         "settings": r.settings, "setting_id": r.setting_id}
                         for r in t.rows
                     ],
                 }
@@ -825,15 +831,16 @@ class RunSpec:
 # --------------------------------------------------------------------------------------------
 
 
+_PLAIN = frozenset({int, str, bool, type(None)})  # kept as they are, inline: no call per leaf
+
+
 def _normalise(value: Any) -> Any:
     if isinstance(value, dict):
-        return {k: _normalise(value[k]) for k in sorted(value)}
+        return {k: v if type(v := value[k]) in _PLAIN else _normalise(v) for k in sorted(value)}
     if isinstance(value, (list, tuple)):
-        return [_normalise(v) for v in value]
+        return [v if type(v) in _PLAIN else _normalise(v) for v in value]
     if isinstance(value, float):
-        if not math.isfinite(value):
-            raise InputError(f"non-finite number {value!r} in a run configuration")
-        return 0.0 if value == 0 else value  # -0.0 and 0.0 are one setting
+        return _finite(value)
     return value
 
 
@@ -846,7 +853,40 @@ def canonical_config(d: Mapping[str, Any]) -> dict[str, Any]:
     sections (which only shape the alignment target it does not have) their defaults.
     Idempotent. Raises InputError for an invalid configuration.
     """
-    return _canonical_from_complete(RunConfig.from_dict(dict(d)).validate().to_dict())
+    return _canonical_of_config(RunConfig.from_dict(dict(d)).validate())
+
+
+def _canonical_of_config(cfg: RunConfig) -> dict[str, Any]:
+    """canonical_config of a validated RunConfig."""
+    if cfg.uses_alignment:
+        return _canonical_walk(cfg)
+    return _canonical_from_complete(cfg.to_dict())
+
+
+@functools.cache
+def _sorted_fields(cls: type) -> tuple[str, ...]:
+    return tuple(sorted(f.name for f in dataclasses.fields(cls)))
+
+
+def _canonical_walk(value: Any) -> Any:
+    """_normalise(value.to_dict()) for a validated RunConfig or a part of it, in one walk
+    instead of two (a 10,000-run grid canonicalises 10,000 configurations); ints, strings
+    and the like are kept inline, without a call each."""
+    if hasattr(type(value), "__dataclass_fields__"):
+        return {name: v if type(v := getattr(value, name)) in _PLAIN else
+                (_finite(v) if type(v) is float else _canonical_walk(v))
+                for name in _sorted_fields(type(value))}
+    if isinstance(value, (list, tuple)):
+        return [v if type(v) in _PLAIN else (_finite(v) if type(v) is float else _canonical_walk(v)) for v in value]
+    if isinstance(value, dict):
+        return {k: _canonical_walk(value[k]) for k in sorted(value)}
+    return _normalise(value)
+
+
+def _finite(value: float) -> float:
+    if not math.isfinite(value):
+        raise InputError(f"non-finite number {value!r} in a run configuration")
+    return 0.0 if value == 0 else value  # -0.0 and 0.0 are one setting
 
 
 def _canonical_from_complete(out: dict[str, Any]) -> dict[str, Any]:
@@ -857,6 +897,19 @@ def _canonical_from_complete(out: dict[str, Any]) -> dict[str, Any]:
         out["text"] = defaults["text"]
         out["scene_graph"] = defaults["scene_graph"]
     return _normalise(out)
+
+
+def _copy_plain(value: Any) -> Any:
+    """A deep copy of JSON-like data (dicts, lists, scalars); copy.deepcopy's memo and dispatch
+    cost several times more over a 10,000-run grid."""
+    if isinstance(value, dict):
+        return {k: v if type(v) in _SCALAR else _copy_plain(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [v if type(v) in _SCALAR else _copy_plain(v) for v in value]
+    return value
+
+
+_SCALAR = frozenset({int, float, str, bool, type(None)})
 
 
 def canonical_json(canonical: Mapping[str, Any]) -> str:
@@ -1071,7 +1124,7 @@ def _build(g: _GridFile, source: _Source, errors: _Errors, path: Path | None, sh
         labels = sorted({r.label for t in tables for r in t.rows})
         errors.add(("baseline",), f"baseline row {g.baseline!r} is not a row of any table"
                    f"{_close(g.baseline, labels)} (rows: {', '.join(labels)})")
-    elif len({run_id_for(r.config) for _, r in holders}) > 1:
+    elif len({r.setting_id for _, r in holders}) > 1:
         where = ", ".join(f"{t.name} (line {r.line})" for t, r in holders)
         errors.add(("baseline",), f"baseline label {g.baseline!r} names different settings in {where}")
 
@@ -1104,7 +1157,7 @@ def _build(g: _GridFile, source: _Source, errors: _Errors, path: Path | None, sh
         )
     if errors.messages:
         return None
-    n_runs = len({run_id_for(r.config) for t in tables for r in t.rows}) * len(seeds)
+    n_runs = len({r.setting_id for t in tables for r in t.rows}) * len(seeds)
     if n_runs > MAX_RUNS:
         errors.add(("tables",), f"the sweep has {n_runs} runs, more than {MAX_RUNS}")
         return None
@@ -1201,11 +1254,14 @@ def _build_table(tname: str, table: _Table, raw: dict[str, Any], base: dict[str,
                            "target: scene_graph or caption")
                 continue
             try:
-                plain = RunConfig.from_dict(merged).validate().to_dict()
+                cfg = RunConfig.from_dict(merged).validate()
             except InputError as e:
                 errors.add(rpath, str(e))
                 continue
-            config = _canonical_from_complete(copy.deepcopy(plain))
+            config = _canonical_of_config(cfg)
+            # A label names the row's own values: the baseline's canonical form drops the
+            # target and text settings it names (otherwise the two agree, and one walk is saved).
+            plain = config if cfg.uses_alignment else cfg.to_dict()
             if explicit_label is not None:
                 label = explicit_label
             elif rule is not None:
@@ -1255,9 +1311,9 @@ def expand(spec: SweepSpec) -> list[RunSpec]:
             for row in table.rows:
                 # row.config is canonical and the seed is a plain int: replacing it keeps it so.
                 # A deep copy: runs must not share nested dicts with each other or with the row.
-                config = copy.deepcopy(row.config)
+                config = _copy_plain(row.config)
                 config["seed"] = seed
-                rid = run_id_for(config)
+                rid = row.setting_id if row.config["seed"] == seed else run_id_for(config)
                 if rid not in configs:
                     order.append(rid)
                     configs[rid] = config

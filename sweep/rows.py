@@ -10,6 +10,7 @@ from __future__ import annotations
 import datetime as dt
 import json
 import math
+import sys
 import time
 from collections.abc import Iterable
 from dataclasses import dataclass
@@ -18,7 +19,7 @@ from typing import Any
 
 @dataclass(frozen=True)
 class RunRow:
-    """One run's row as the scheduler needs it (from ResultsDB.runs())."""
+    """One run's row as the scheduler needs it (from ResultsDB.run_states())."""
 
     id: str
     status: str
@@ -43,9 +44,10 @@ def _none_if_nan(v: Any) -> Any:
             return None
     except TypeError:
         pass
+    pd = sys.modules.get("pandas")  # a value can be pandas' NaT or NA only where pandas is loaded
+    if pd is None:
+        return v
     try:
-        import pandas as pd
-
         if v is pd.NaT or (not isinstance(v, (str, dict, list)) and pd.isna(v)):
             return None
     except (TypeError, ValueError):
@@ -53,9 +55,11 @@ def _none_if_nan(v: Any) -> Any:
     return v
 
 
-def run_row(rec: dict) -> RunRow:
-    """A runs-table record (a DataFrame row or ResultsDB.get_run) as a RunRow."""
-    rec = {k: _none_if_nan(v) for k, v in rec.items()}
+def run_row(rec: dict, *, clean: bool = False) -> RunRow:
+    """A runs-table record (a DataFrame row, ResultsDB.get_run or run_states) as a RunRow;
+    `clean`: straight from SQL, where a missing value is None, never NaN or NaT."""
+    if not clean:
+        rec = {k: _none_if_nan(v) for k, v in rec.items()}
     progress = rec.get("progress_json") or {}
     if isinstance(progress, str):
         try:
@@ -81,19 +85,13 @@ def run_row(rec: dict) -> RunRow:
 
 
 def read_runs(db: Any, sweep: str) -> dict[str, RunRow]:
-    """The sweep's runs by id (from ResultsDB.runs), with NaN/NaT normalised to None and progress parsed."""
-    return _rows(db.runs(sweep))
+    """The sweep's runs by id (from ResultsDB.run_states), progress parsed."""
+    return {str(rec["id"]): run_row(rec, clean=True) for rec in db.run_states(sweep)}
 
 
 def read_runs_by_id(db: Any, run_ids: Iterable[str]) -> dict[str, RunRow]:
-    """The runs of `run_ids` by id (from ResultsDB.runs_by_id), as read_runs gives them."""
-    return _rows(db.runs_by_id(run_ids))
-
-
-def _rows(df: Any) -> dict[str, RunRow]:
-    if df is None or len(df) == 0:
-        return {}
-    return {str(rec["id"]): run_row(rec) for rec in df.to_dict(orient="records")}
+    """The runs of `run_ids` by id, as read_runs gives them."""
+    return {str(rec["id"]): run_row(rec, clean=True) for rec in db.run_states(ids=run_ids)}
 
 
 def timestamp_s(ts: Any) -> float | None:

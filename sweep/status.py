@@ -23,7 +23,7 @@ from sweep.rows import (
     format_duration,
     last_line,
     preparation_stages,
-    read_runs,
+    run_row,
     timestamp_s,
 )
 from sweep.states import CLAIMABLE, DISPLAY_ORDER
@@ -194,13 +194,6 @@ def estimate_eta_s(
     return remaining / max(1, slots)
 
 
-def _memberships(db: Any, sweep: str) -> list[dict]:
-    df = db.memberships(sweep)
-    if df is None or len(df) == 0:
-        return []
-    return df.to_dict(orient="records")
-
-
 def compute_status(
     db: Any,
     sweep: str,
@@ -212,7 +205,9 @@ def compute_status(
 ) -> SweepStatus:
     """The status of `sweep` from the database: its runs, their table memberships and its
     shared preparation."""
-    return build_status(sweep, read_runs(db, sweep), _memberships(db, sweep), stale_after_s=stale_after_s,
+    members, states = db.membership_states(sweep)
+    rows = {str(s["id"]): run_row(s, clean=True) for s in states}
+    return build_status(sweep, rows, members, stale_after_s=stale_after_s,
                         table_order=table_order, slots=slots, now=now, preparation=db.preparation(sweep))
 
 
@@ -407,6 +402,42 @@ def coverage_table(cov: TableCoverage) -> Table:
     return tbl
 
 
+# A table with more rows than a screen holds is summarised: its counts per state, then only
+# the rows that need a look. Rendering 10,000 rows takes rich many seconds and helps no one;
+# `sweep status --json` keeps every cell.
+MATRIX_ROWS = 50
+# States a summary lists row by row: under way, or ended without a result.
+NOTABLE = ("running", "stale", "failed", "diverged", "cancelled", "pruned")
+
+
+def coverage_view(cov: TableCoverage, max_rows: int = MATRIX_ROWS) -> Any:
+    """The table's matrix, or its summary when it has more than `max_rows` rows."""
+    if len(cov.rows) <= max_rows:
+        return coverage_table(cov)
+    counts: dict[str, int] = {}
+    for row in cov.rows:
+        for cell in row.cells.values():
+            counts[cell.status] = counts.get(cell.status, 0) + 1
+    head = Text(f"{cov.name}  ({cov.completed_cells}/{cov.total_cells} cells done; {len(cov.rows)} rows, "
+                "summarised: `sweep status --json` lists every cell)")
+    line = Text("  ")
+    for status in (*DISPLAY_ORDER, "stale", "missing"):
+        if counts.get(status):
+            sym, style = CELL_STYLE.get(status, (status, ""))
+            line.append(sym, style=style)
+            line.append(f" {counts[status]} {status}   ")
+    notable = [r for r in cov.rows if any(c.status in NOTABLE for c in r.cells.values())]
+    parts: list[Any] = [head, line]
+    if notable:
+        shown = TableCoverage(name=f"rows with a cell {', '.join(NOTABLE)}: {len(notable)}"
+                                   + (f" (the first {max_rows})" if len(notable) > max_rows else ""),
+                              seeds=cov.seeds, rows=notable[:max_rows])
+        tbl = coverage_table(shown)
+        tbl.title = shown.name
+        parts.append(tbl)
+    return Group(*parts)
+
+
 def legend() -> Text:
     t = Text("legend: ", style="dim")
     for status in ("completed", "running", "pending", "cancelled", "failed", "diverged", "pruned", "stale"):
@@ -423,7 +454,7 @@ def render_status(st: SweepStatus, console: Console) -> None:
         console.print(preparation_table(st))
     for cov in st.tables:
         console.print()
-        console.print(coverage_table(cov))
+        console.print(coverage_view(cov))
     console.print(legend())
     if st.running:
         console.print()

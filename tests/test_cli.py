@@ -316,6 +316,58 @@ def test_status_marks_runs_with_old_heartbeats_stale(existing_db: Path):
     assert cells[rid] == "stale"
 
 
+def test_status_summarises_a_table_longer_than_a_screen_and_lists_the_rows_that_need_a_look(tmp_path: Path):
+    from sweep.db import ResultsDB
+    from sweep.grid import expand, load_grid
+    from sweep.status import MATRIX_ROWS
+
+    values = ", ".join(f"{(i + 1) / 100:.2f}" for i in range(MATRIX_ROWS + 10))
+    grid = tmp_path / "long.yaml"
+    grid.write_text(f"name: long\nseeds: {{count: 1}}\nbaseline: LAW\ntables:\n  main:\n    include:\n"
+                    f"      - {{label: LAW, target: none}}\n  sweep:\n    label: \"sg={{lambda_sg}}\"\n"
+                    f"    grid:\n      target: [scene_graph]\n      lambda_sg: [{values}]\n")
+    url = f"sqlite:///{tmp_path / 'results.db'}"
+    db = ResultsDB(url)
+    spec = load_grid(grid)
+    runs = expand(spec)
+    db.register_sweep(spec, runs)
+    sg = {r.memberships[0].row_label: r.id for r in runs}
+    assert db.claim(sg["sg=0.07"], host="box", pid=1, device="cpu")
+    assert db.claim(sg["sg=0.3"], host="box", pid=1, device="cpu")
+    db.finish(sg["sg=0.3"], "failed", error="ValueError: boom")
+    assert db.claim(sg["sg=0.4"], host="box", pid=1, device="cpu")
+    db.finish(sg["sg=0.4"], "completed", train_seconds=1.0)
+    db.close()
+
+    human = _invoke(["status", "--sweep", "long", "--db", url], env={"COLUMNS": "200"})
+    assert human.exit_code == 0, human.output
+    out = human.output
+    assert f"{MATRIX_ROWS + 10} rows, summarised" in out
+    assert "1 completed" in out and "1 running" in out and "1 failed" in out and f"{MATRIX_ROWS + 7} pending" in out
+    # The rows that need a look are listed; the pending and completed ones are not.
+    assert "sg=0.07" in out and "sg=0.3 " in out
+    assert "sg=0.4 " not in out.split("rows with a cell")[1] and "sg=0.55" not in out
+    # The short table keeps its full matrix, with its one pending cell.
+    assert "LAW" in out
+    # --json keeps every cell.
+    st = json.loads(_invoke(["status", "--sweep", "long", "--db", url, "--json"]).stdout)
+    assert sum(len(t["rows"]) for t in st["tables"]) == MATRIX_ROWS + 11
+
+
+def test_status_of_a_sweep_named_in_the_database_uses_its_registered_executor(existing_db: Path):
+    from sweep.db import ResultsDB
+
+    url = f"sqlite:///{existing_db}"
+    db = ResultsDB(url)
+    rid = db.runs("smoke")["id"].iloc[0]
+    assert db.claim(rid, host="box", pid=1, device="cpu")
+    with db.engine.begin() as conn:  # a heartbeat 90 s old: stale for the smoke grid's 60 s, not for 300 s
+        conn.exec_driver_sql("UPDATE runs SET heartbeat_at = datetime('now', '-90 seconds') WHERE id = ?", (rid,))
+    db.close()
+    st = json.loads(_invoke(["status", "--sweep", "smoke", "--db", url, "--json"]).stdout)
+    assert [r["run_id"] for r in st["stale"]] == [rid]
+
+
 def test_help_of_every_command():
     for cmd in ([], ["run"], ["status"], ["report"]):
         res = _invoke([*cmd, "--help"])

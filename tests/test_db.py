@@ -110,6 +110,22 @@ def test_migrations_create_exactly_the_models(db_url: str) -> None:
     db.close()
 
 
+def test_schema_head_is_alembics_head_and_a_database_there_opens_without_alembic(db_url: str) -> None:
+    import subprocess
+    import sys
+
+    from sweep.db import SCHEMA_HEAD
+
+    assert SCHEMA_HEAD == _head()  # a new migration must move SCHEMA_HEAD with it
+    ResultsDB(db_url).close()
+    # A fresh interpreter opens the migrated database and reads it without importing Alembic.
+    code = ("import sys; from sweep.db import ResultsDB; db = ResultsDB(sys.argv[1]); db.run_states(); "
+            "print('alembic' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code, db_url], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "False"
+
+
 def test_upgrading_a_database_of_the_first_schema_keeps_its_runs(db_url: str) -> None:
     from alembic import command
 

@@ -129,7 +129,7 @@ def validate_config(cfg: SceneGraphConfig) -> None:
         )
     names = list(cfg.proximity_names) + list(cfg.visibility_names)
     for name in names:
-        if not name or any(c.isspace() for c in name):
+        if not name or len(name.split()) != 1 or name.strip() != name:
             raise InputError(f"scene_graph: relation name {name!r} must be non-empty without spaces")
     # The structured text lists an actor's relations by name alone: every name must be unique.
     fixed = DIRECTION_RELATIONS + LATERAL_RELATIONS + HEADING_RELATIONS + MOTION_STATES + (EGO,)
