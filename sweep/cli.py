@@ -214,7 +214,12 @@ def _check_launch(launch: str) -> None:
 def _backend(cli_value: str | None, executor: Any, detach: bool) -> str:
     from sweep.execution.remote import resolve_backend
 
+    from sweep.execution.protocol import ENGINE_JOB_ENV
+
     backend = resolve_backend(cli_value, executor.backend)
+    if backend != "local" and os.environ.get(ENGINE_JOB_ENV):
+        raise InputError(f"--backend {backend}: this is a task of {os.environ[ENGINE_JOB_ENV]}, which trains here "
+                         "(--backend local); it does not submit tasks of its own")
     if detach and backend == "local":
         raise InputError("--detach needs --backend slurm or ray (a local sweep runs in this process)")
     return backend

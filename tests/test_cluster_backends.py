@@ -138,6 +138,7 @@ class StandInEngine:
             argv = list(c.argv)
             assert argv[argv.index("agent") + 1:argv.index("agent") + 3] == ["--sweep", "cluster"]
             assert argv[argv.index("--max-runs") + 1] == "1"
+            assert argv[argv.index("--backend") + 1] == "local"  # a task trains; it never submits tasks
         self.pending = [None] * len(commands)
         self.rounds.append([])
         return f"{len(commands)} task(s)"
@@ -233,3 +234,25 @@ def test_a_tasks_gpus_come_from_its_block_else_from_executor_gpus_per_run():
     assert (ex.slurm.gpus_per_run, ex.ray.gpus_per_run) == (2, 2.0)
     ex = load_grid_text(_grid("  gpus_per_run: 2\n  slurm: {gpus_per_run: 4}\n  ray: {gpus_per_run: 1}\n")).executor
     assert (ex.slurm.gpus_per_run, ex.ray.gpus_per_run) == (4, 1.0)
+
+
+def test_an_engine_task_never_submits_tasks_of_its_own(tmp_path):
+    """A task's agent reads the sweep's registered executor, whose backend is the cluster's:
+    it must train (the task commands say --backend local), and refuses to submit if told to."""
+    from typer.testing import CliRunner
+
+    from sweep.cli import app
+    from sweep.execution.protocol import ENGINE_JOB_ENV
+    from sweep.execution.remote import agent_commands
+
+    spec = load_grid_text(_grid("  backend: slurm\n"))
+    url = f"sqlite:///{tmp_path / 'results.db'}"
+    database = ResultsDB(url)
+    database.register_sweep(spec, expand(spec))
+    database.close()
+    (command,) = agent_commands("cluster", tmp_path)(["any"])
+    assert command.argv[command.argv.index("--backend") + 1] == "local"
+    res = CliRunner().invoke(app, ["agent", "--sweep", "cluster", "--db", url, "--results-dir", str(tmp_path),
+                                   "--backend", "slurm"], env={ENGINE_JOB_ENV: "SLURM job 7_1"})
+    assert res.exit_code == 2
+    assert "this is a task of SLURM job 7_1" in res.output

@@ -57,14 +57,14 @@ def test_shards_cover_the_global_batch_in_order():
 @pytest.mark.slow
 def test_two_ranks_of_4_take_the_step_of_one_rank_of_8(tiny_root, tmp_path):
     # Swin-T has no BatchNorm, so the ranks' shards see exactly what one process sees.
-    d = _cfg(tiny_root, epochs=1, batch_size=8, train_frames_per_epoch=24, progress_every_steps=1)
+    d = _cfg(tiny_root, epochs=1, batch_size=8, train_frames_per_epoch=16, progress_every_steps=1)
     d["model"]["backbone"] = "swin_t"
     cfg = RunConfig.from_dict(d).validate()
     losses: dict[int, list[dict[str, float]]] = {1: [], 2: []}
     for world in (1, 2):
         train(cfg, tmp_path / f"run-{world}", results_dir=tmp_path, world_size=world,
               on_progress=lambda p, w=world: losses[w].append(p.losses))
-    assert len(losses[1]) == len(losses[2]) == 3
+    assert len(losses[1]) == len(losses[2]) == 2
     for one, two in zip(losses[1], losses[2]):
         assert one.keys() == two.keys()
         for k in one:

@@ -248,12 +248,16 @@ def test_resnet50_stays_an_option_for_the_paper_preset():
 
 @pytest.mark.slow
 def test_paper_preset_forward_backward_on_cpu_at_batch_1():
+    # The paper's architecture (Swin-T, its widths and depths) at half its image side, 192 x 320
+    # instead of 384 x 640: every layer and the padding of sizes that are not a multiple of the
+    # window run, at a quarter of the compute (minutes on a 2-core CI machine otherwise).
     torch.manual_seed(0)
-    model = build_model(architecture("paper"), 384, 640, 384)
+    h, w = 192, 320
+    model = build_model(architecture("paper"), h, w, 384)
     g = torch.Generator().manual_seed(0)
-    images = torch.randint(0, 256, (1, 6, 384, 640, 3), dtype=torch.uint8, generator=g)
+    images = torch.randint(0, 256, (1, 6, h, w, 3), dtype=torch.uint8, generator=g)
     targets = _targets(1, text_dim=384)
-    calibration = _calibration(1, 384, 640)
+    calibration = _calibration(1, h, w)
     terms = training_objective(model, images, images, targets, LossWeights(scene_graph=0.1, temporal=0.1),
                                calibration, calibration)
     terms.total.backward()

@@ -219,8 +219,10 @@ def agent_commands(sweep: str, results_dir: Path, *, log_dir: Path | None = None
         nonlocal submitted
         # The agent's preparation finds the data this driver prepared and returns at once; a
         # worker is one interpreter (exec): a fork server would cost more than it saves here.
+        # --backend local: the task trains here; the sweep's registered executor.backend
+        # (slurm, ray) would have it submit tasks of its own.
         argv = (sys.executable, "-m", CLI_MODULE, "agent", "--sweep", sweep, "--results-dir", str(results_dir),
-                "--max-runs", "1", "--idle-exit", "0", "--jobs", "1", "--launch", "exec")
+                "--backend", "local", "--max-runs", "1", "--idle-exit", "0", "--jobs", "1", "--launch", "exec")
         first, submitted = submitted, submitted + len(run_ids)
         return [TaskCommand(argv=argv, log_path=str(log_dir / f"task-{first + i}.log") if log_dir else None)
                 for i in range(len(run_ids))]

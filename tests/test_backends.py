@@ -1,0 +1,304 @@
+"""The SLURM and Ray backends end to end: the real `sweep` CLI, a real single-node SLURM
+cluster and a real Ray head (tests/cluster_engines.py), the smoke grid on the tiny preset.
+
+Every test trains in one shared results folder, so the smoke data is prepared once; each
+test has a sweep of its own (the grid's name), and the SLURM tests use PostgreSQL when the
+server fixture is there. Each engine task is an agent for one run. What each test checks:
+- SLURM: the smoke grid completes, each run claimed once, from one job array, with the logs
+  under results/runs/<id>/ and results/slurm/<array>/;
+- SLURM: a task sent USR2 (its time-limit / preemption signal) mid-run is requeued, and the
+  run resumes from its checkpoint without counting an attempt;
+- SLURM: `sweep cancel` stops the running runs and the pending tasks; a rerun finishes them;
+- Ray: the smoke grid completes, each run claimed once;
+- Ray: the Ray worker process of a run killed with SIGKILL: the run is re-queued and resumed;
+- Ray: Ctrl-C cancels the tasks, no run is left running, no agent is left alive.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+
+from cluster_engines import ray_head, slurm_cluster  # noqa: F401 - fixtures
+
+ROOT = Path(__file__).resolve().parents[1]
+SMOKE = ROOT / "examples" / "smoke.yaml"
+TIMEOUT_S = 900
+
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(TIMEOUT_S)]
+
+
+@pytest.fixture(scope="module")
+def work(tmp_path_factory) -> Path:
+    return tmp_path_factory.mktemp("backends")
+
+
+def smoke_grid(work: Path, name: str, *, backend: str, seed: int, epochs: int = 2, tables: dict | None = None,
+               **executor) -> Path:
+    """The smoke grid on one seed. Each test takes a seed of its own: a run's id is its
+    configuration, and the tests share a results folder, so two tests on one seed would share
+    runs (and the second would find the first's checkpoints)."""
+    g = yaml.safe_load(SMOKE.read_text())
+    g["name"] = name
+    if tables is not None:
+        g["tables"] = tables
+    g["seeds"] = [seed]
+    g["train"] = {**g["train"], "epochs": epochs}
+    g["executor"] = {"stale_after_s": 60, "max_attempts": 2, "backend": backend, **executor}
+    path = work / f"{name}.yaml"
+    path.write_text(yaml.safe_dump(g, sort_keys=False))
+    return path
+
+
+class Cli:
+    def __init__(self, work: Path, db_url: str):
+        self.work = work
+        self.results = work / "results"
+        self.db_url = db_url
+
+    def argv(self, *args: str) -> list[str]:
+        return [sys.executable, "-m", "sweep.cli", *args]
+
+    def env(self) -> dict[str, str]:
+        return {**os.environ, "SGSWEEP_DB": self.db_url}
+
+    def run(self, *args: str, timeout: float = TIMEOUT_S) -> subprocess.CompletedProcess:
+        return subprocess.run(self.argv(*args, "--results-dir", str(self.results)), capture_output=True, text=True,
+                              cwd=self.work, env=self.env(), timeout=timeout)
+
+    def start(self, *args: str) -> subprocess.Popen:
+        return subprocess.Popen(self.argv(*args, "--results-dir", str(self.results)), stdout=subprocess.PIPE,
+                                stderr=subprocess.STDOUT, text=True, cwd=self.work, env=self.env())
+
+    def runs(self, sweep: str) -> dict[str, dict]:
+        from sweep.db import ResultsDB
+
+        db = ResultsDB(self.db_url, migrate=False)
+        try:
+            df = db.runs(sweep)
+            return {str(r["id"]): r for r in df.to_dict(orient="records")} if len(df) else {}
+        finally:
+            db.close()
+
+    def log(self, run_id: str) -> str:
+        path = self.results / "runs" / run_id / "worker.log"
+        return path.read_text() if path.exists() else ""
+
+
+def wait_for(what: str, probe, *, timeout_s: float = TIMEOUT_S, procs=()):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        got = probe()
+        if got:
+            return got
+        for p in procs:
+            if p.poll() is not None:
+                raise AssertionError(f"waiting for {what}: the command exited {p.returncode}:\n{p.stdout.read()}")
+        time.sleep(0.5)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def mid_run(cli: Cli, sweep: str, epoch: int = 1):
+    """A running run whose epoch `epoch` is checkpointed and whose next epoch trains."""
+    from model.train import checkpoint_paths
+
+    for rid, r in cli.runs(sweep).items():
+        ckpts = [e for e, _ in checkpoint_paths(cli.results / "runs" / rid)]
+        if r["status"] == "running" and epoch in ckpts:
+            return rid, r
+    return None
+
+
+def alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[-1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False
+
+
+def parent_of(pid: int) -> int | None:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return int(f.read().rsplit(")", 1)[-1].split()[1])
+    except (FileNotFoundError, ValueError):
+        return None
+
+
+def cmdline(pid: int) -> str:
+    try:
+        with open(f"/proc/{pid}/cmdline", "rb") as f:
+            return f.read().replace(b"\0", b" ").decode(errors="replace")
+    except FileNotFoundError:
+        return ""
+
+
+# ----------------------------------------------------------------------------- SLURM
+
+
+@pytest.fixture(scope="module")
+def slurm_cli(work, slurm_cluster, request) -> Cli:
+    try:
+        url = request.getfixturevalue("postgresql_url")
+    except pytest.FixtureLookupError:
+        url = f"sqlite:///{work / 'slurm.db'}"
+    return Cli(work, url)
+
+
+SLURM_TASK = {"time_min": 20, "cpus_per_run": 1, "mem_gb": 1.5, "array_parallelism": 2}
+
+
+def test_slurm_smoke_grid_completes_each_run_claimed_once(slurm_cli, work):
+    grid = smoke_grid(work, "slurm-smoke", backend="slurm", seed=0, slurm=SLURM_TASK)
+    done = slurm_cli.run("run", str(grid))
+    out = done.stdout + done.stderr
+    assert done.returncode == 0, out
+    assert "Traceback" not in out
+    runs = slurm_cli.runs("slurm-smoke")
+    assert len(runs) == 4
+    assert {r["status"] for r in runs.values()} == {"completed"}, runs
+    assert [r["attempts"] for r in runs.values()] == [1, 1, 1, 1]  # each claimed once
+    # submitit's folder per array task, ARRAY_TASK, under results/slurm/.
+    tasks = sorted(p.name for p in (slurm_cli.results / "slurm").iterdir() if p.is_dir() and "_" in p.name)
+    arrays = {t.split("_")[0] for t in tasks}
+    assert len(arrays) == 1 and len(tasks) == 4, tasks  # one array of four tasks for the four runs
+    assert "SLURM job array" in out and "4 task(s)" in out
+    for t in tasks:
+        assert "exited with status 0" in (slurm_cli.results / "slurm" / t / f"{t}_0_log.out").read_text()
+    for rid in runs:
+        assert "completed 2 epoch(s)" in slurm_cli.log(rid)
+        assert f"running in SLURM job {next(iter(arrays))}_" in slurm_cli.log(rid)
+
+
+def test_slurm_preempted_task_requeues_and_resumes_without_an_attempt(slurm_cli, work):
+    grid = smoke_grid(work, "slurm-preempt", backend="slurm", seed=11, epochs=5,
+                      slurm=SLURM_TASK, tables={"one": {"include": [{"label": "LAW", "target": "none"}]}})
+    p = slurm_cli.start("run", str(grid))
+    rid, _ = wait_for("the run mid-way (epoch 1 checkpointed)", lambda: mid_run(slurm_cli, "slurm-preempt"),
+                      procs=[p])
+    job = wait_for("the run's SLURM job in its heartbeat",
+                   lambda: _engine_job(slurm_cli.runs("slurm-preempt")[rid]), procs=[p]).split()[-1]
+    # What SLURM sends signal_delay_s before the time limit, or at preemption.
+    sent = subprocess.run(["scancel", "--signal=USR2", job], capture_output=True, text=True, timeout=60)
+    assert sent.returncode == 0, sent.stderr
+    wait_for("the task requeued", lambda: _requeued(job), procs=[p], timeout_s=300)
+    # SLURM holds a requeued batch job for two minutes; an operator may release it at once.
+    subprocess.run(["scontrol", "update", f"JobId={job}", "StartTime=now"], capture_output=True, timeout=60)
+    out, _ = p.communicate(timeout=TIMEOUT_S)
+    assert p.returncode == 0, out
+    run = slurm_cli.runs("slurm-preempt")[rid]
+    assert run["status"] == "completed"
+    assert run["attempts"] == 1  # the requeue did not count as an attempt
+    log = slurm_cli.log(rid)
+    assert "preempted" in log
+    assert "resumed from the checkpoint of epoch" in log
+    assert log.count("worker pid=") == 2  # the same run, trained by the requeued task
+
+
+def _requeued(job: str) -> bool:
+    out = subprocess.run(["scontrol", "show", "job", job], capture_output=True, text=True, timeout=60).stdout
+    return "Restarts=1" in out and "JobState=PENDING" in out
+
+
+def _engine_job(run: dict) -> str | None:
+    import json
+
+    progress = run.get("progress_json") or "{}"
+    job = json.loads(progress).get("engine_job") if isinstance(progress, str) else progress.get("engine_job")
+    return job or None
+
+
+def test_slurm_cancel_stops_the_rest_and_a_rerun_finishes_them(slurm_cli, work):
+    from sweep.execution.slurm import sweep_jobs
+
+    two = {"one": {"include": [{"label": "LAW", "target": "none"},
+                               {"label": "SG", "target": "scene_graph", "lambda_sg": 0.1}]}}
+    grid = smoke_grid(work, "slurm-cancel", backend="slurm", seed=12, epochs=5, slurm=SLURM_TASK, tables=two)
+    detached = slurm_cli.run("run", str(grid), "--detach")
+    assert detached.returncode == 0, detached.stdout + detached.stderr
+    assert "submitted" in detached.stdout
+    rid, _ = wait_for("a run mid-way", lambda: mid_run(slurm_cli, "slurm-cancel"))
+    cancelled = slurm_cli.run("cancel", "--sweep", "slurm-cancel", timeout=300)
+    assert cancelled.returncode == 0, cancelled.stdout + cancelled.stderr
+    assert "scancel" in cancelled.stdout
+    wait_for("no task of the sweep left on SLURM", lambda: not sweep_jobs("slurm-cancel"), timeout_s=120)
+    runs = slurm_cli.runs("slurm-cancel")
+    assert "running" not in {r["status"] for r in runs.values()}, runs
+    assert runs[rid]["status"] == "cancelled"
+    again = slurm_cli.run("run", str(grid))
+    assert again.returncode == 0, again.stdout + again.stderr
+    runs = slurm_cli.runs("slurm-cancel")
+    assert {r["status"] for r in runs.values()} == {"completed"}
+    assert "resumed from the checkpoint of epoch" in slurm_cli.log(rid)
+
+
+# ----------------------------------------------------------------------------- Ray
+
+
+@pytest.fixture(scope="module")
+def ray_cli(work, ray_head) -> Cli:
+    return Cli(work, f"sqlite:///{work / 'ray.db'}")
+
+
+def test_ray_smoke_grid_completes_each_run_claimed_once(ray_cli, ray_head, work):
+    grid = smoke_grid(work, "ray-smoke", backend="ray", seed=20, ray={"address": ray_head.address, "cpus_per_run": 1})
+    done = ray_cli.run("run", str(grid))
+    out = done.stdout + done.stderr
+    assert done.returncode == 0, out
+    assert "Traceback" not in out
+    runs = ray_cli.runs("ray-smoke")
+    assert len(runs) == 4
+    assert {r["status"] for r in runs.values()} == {"completed"}, runs
+    assert [r["attempts"] for r in runs.values()] == [1, 1, 1, 1]
+    assert "4 Ray task(s)" in out
+
+
+def _ray_worker_of(pid: int) -> int | None:
+    """The Ray worker process (`ray::run_agent`) that a training worker descends from (through
+    the task's agent)."""
+    while pid and pid > 1:
+        if cmdline(pid).startswith("ray::"):
+            return pid
+        pid = parent_of(pid)
+    return None
+
+
+def test_ray_killed_worker_requeues_and_resumes(ray_cli, ray_head, work):
+    grid = smoke_grid(work, "ray-kill", backend="ray", seed=21, epochs=5, ray={"address": ray_head.address},
+                      tables={"one": {"include": [{"label": "LAW", "target": "none"}]}})
+    p = ray_cli.start("run", str(grid))
+    rid, run = wait_for("the run mid-way (epoch 1 checkpointed)", lambda: mid_run(ray_cli, "ray-kill"), procs=[p])
+    victim = _ray_worker_of(int(run["pid"]))
+    assert victim is not None, f"no ray:: process above worker {run['pid']}"
+    os.kill(victim, signal.SIGKILL)
+    out, _ = p.communicate(timeout=TIMEOUT_S)
+    assert p.returncode == 0, out
+    run = ray_cli.runs("ray-kill")[rid]
+    assert run["status"] == "completed"
+    log = ray_cli.log(rid)
+    assert log.count("worker pid=") == 2
+    assert "resumed from the checkpoint of epoch" in log
+
+
+def test_ray_ctrl_c_cancels_the_tasks(ray_cli, ray_head, work):
+    # Epochs of under a second each: 40 of them outlast the interrupt by far.
+    grid = smoke_grid(work, "ray-interrupt", backend="ray", seed=22, epochs=40, ray={"address": ray_head.address},
+                      tables={"one": {"include": [{"label": "LAW", "target": "none"}]}})
+    p = ray_cli.start("run", str(grid))
+    wait_for("a run mid-way", lambda: mid_run(ray_cli, "ray-interrupt"), procs=[p])
+    pids = [int(r["pid"]) for r in ray_cli.runs("ray-interrupt").values() if r["status"] == "running" and r["pid"]]
+    p.send_signal(signal.SIGINT)
+    out, _ = p.communicate(timeout=300)
+    assert p.returncode == 130, out
+    runs = ray_cli.runs("ray-interrupt")
+    assert "running" not in {r["status"] for r in runs.values()}, runs
+    assert any(r["status"] == "cancelled" for r in runs.values())
+    assert not [pid for pid in pids if alive(pid)]
+    assert "cancelled" in out
