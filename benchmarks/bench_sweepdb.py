@@ -11,8 +11,9 @@ throwaway one started as the tests start theirs):
 - `sweep status --sweep NAME` and `sweep status --sweep NAME --json` (wall, new interpreters)
   and the same status computed and rendered in this process, on the fresh sweep and again
   with --claims runs finished and --agents running;
-- claims per second with --agents processes racing `claim_next` + `finish` over --claims runs,
-  and whether every run was claimed exactly once;
+- claims per second with --agents processes racing through the sweep's runs in plan order
+  (claim + finish, as schedulers do) over --claims runs, and whether every run was claimed
+  exactly once;
 - the scheduler's own database load per running run: statements per second issued by a
   SweepScheduler holding --agents running runs (workers that only sleep) over --load-s s;
 - record_evaluation throughput and the DataFrame reads the report makes.
@@ -92,19 +93,22 @@ def in_process_status(db: ResultsDB) -> tuple[float, float]:
 
 
 def agent(url: str, quota: int, ready: mp.Queue, go: mp.Event, out: mp.Queue) -> None:
-    """Claim and finish runs of the sweep until `quota` are done or none is left (from `go`)."""
+    """From `go`: claim and finish runs until `quota` are done or none is left, as a scheduler
+    does: through the sweep's claimable runs in plan order (read once), one conditional UPDATE
+    per try, a run another agent took first being skipped."""
     db = ResultsDB(url, migrate=False)
-    db.run_states(ids=[])  # connected and warm before the clock starts
+    order = db.claimable(SWEEP)
     claimed: list[str] = []
     error = None
     ready.put(os.getpid())
     go.wait()
     t = time.perf_counter()
     try:
-        while len(claimed) < quota:
-            rid = db.claim_next(SWEEP, host="bench", pid=os.getpid(), device="cpu")
-            if rid is None:
+        for rid in order:
+            if len(claimed) >= quota:
                 break
+            if not db.claim(rid, host="bench", pid=os.getpid(), device="cpu"):
+                continue
             claimed.append(rid)
             db.finish(rid, "completed", train_seconds=1.0)
     except Exception as exc:  # reported, not raised: whether any occur is the point
@@ -136,7 +140,7 @@ def race(url: str, agents: int, claims: int) -> None:
     attempts = {r["id"]: r["attempts"] for r in db.run_states(ids=ids)}
     db.close()
     once = len(ids) == len(set(ids)) and all(a == 1 for a in attempts.values())
-    print(f"  claims: {agents} agents racing claim_next + finish: {len(ids)} runs in {wall:.2f} s "
+    print(f"  claims: {agents} agents racing claim + finish in plan order: {len(ids)} runs in {wall:.2f} s "
           f"({len(ids) / wall:.0f} claims/s), each claimed once: {once}, errors: {errors or 'none'}")
 
 

@@ -599,6 +599,8 @@ class ResultsDB:
             .order_by(Run.seed, func.min(Membership.row_index), Run.id)
         )
         skip = set(exclude)
+        if limit is not None:  # in SQL: a 10,000-run sweep's agents ask for a few ids at a time
+            q = q.limit(limit + len(skip))
         with self._read() as conn:
             ids = [rid for rid in conn.execute(q).scalars() if rid not in skip]
         return ids[:limit] if limit is not None else ids
