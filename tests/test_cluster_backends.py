@@ -125,6 +125,7 @@ class StandInEngine:
     (complete it, or die and hand it back)."""
 
     name = "stand-in"
+    stops_tasks = False
 
     def __init__(self, database: ResultsDB, script: list[list[str]]):
         self.db = database

@@ -76,6 +76,7 @@ class RayEngine:
     """Submits tasks to a Ray cluster, counts those still running, cancels them."""
 
     name = "ray"
+    stops_tasks = True  # stop() cancels the tasks
 
     def __init__(self, settings: Any, *, sweep: str, env: dict[str, str], local_cpus: int | None = None) -> None:
         """`settings`: a grid's executor.ray (sweep.grid.RaySettings, validated there)."""
@@ -128,14 +129,15 @@ class RayEngine:
         return "the sweep's Ray tasks were cancelled; `sweep run` again continues"
 
     def stop(self, timeout_s: float = 90.0) -> None:
-        """Cancel every task (their workers stop their runs cleanly) and wait for them to end."""
+        """Cancel every task and wait for them to end. Forced: a KeyboardInterrupt raised in the
+        task (force=False) was seen not to reach it. The driver has stopped the runs first
+        (remote.drive): a forced cancel kills the task's processes, but not the run's worker,
+        which has a session of its own."""
         for ref in self._settle():
-            self.ray.cancel(ref, force=False)
+            self.ray.cancel(ref, force=True)
         deadline = time.monotonic() + timeout_s
         while self._settle() and time.monotonic() < deadline:
             time.sleep(0.5)
-        for ref in self.refs:  # still there: the Ray worker is stuck; kill it (its child follows)
-            self.ray.cancel(ref, force=True)
 
     def close(self) -> None:
         if self.started_here:

@@ -22,7 +22,7 @@ from typing import Any, Protocol
 
 from model.errors import InputError
 
-from sweep.execution.cancel import CANCEL_NOTE
+from sweep.execution.cancel import CANCEL_NOTE, cancel_runs
 from sweep.execution.launchers import WORKER_MODULE
 from sweep.execution.preparation import configs_file
 from sweep.execution.protocol import DB_ENV
@@ -40,6 +40,7 @@ class Engine(Protocol):
     """What the driver needs of a cluster engine."""
 
     name: str
+    stops_tasks: bool  # whether stop() ends the tasks (Ray) or leaves them running (SLURM)
 
     def submit(self, commands: list[TaskCommand]) -> str: ...  # one task per command; what was submitted
     def live_tasks(self) -> int: ...  # tasks submitted by this driver that have not ended
@@ -56,6 +57,8 @@ class DriverSettings:
     detach: bool = False
     # Rounds of tasks in a row that may end without finishing any run before the driver gives up.
     idle_rounds: int = 2
+    # After Ctrl-C, how long stopped workers get to record their runs before they are marked.
+    settle_s: float = 120.0
 
 
 def engine_slot(row: RunRow) -> Slot:
@@ -170,6 +173,14 @@ def drive(db: Any, sweep: str, runs: Sequence[PlannedRun], engine: Engine, repor
     except KeyboardInterrupt:
         outcome.interrupted = True
         reporter.note("interrupted")
+        if engine.stops_tasks:
+            # The runs first, as `sweep cancel` stops them: each worker here gets SIGTERM (it
+            # stops after its current step and records the run cancelled), one elsewhere finds
+            # the mark at its next heartbeat. Cancelling a task alone would leave its worker,
+            # which has a session of its own, training.
+            rows = read_runs(db, sweep)
+            cancel_runs(db, {rid: rows[rid] for rid in order if rid in rows and rows[rid].status == "running"},
+                        grace_s=settings.settle_s)
         engine.stop()
         reporter.note(engine.interrupt_message())
     finally:

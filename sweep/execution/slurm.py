@@ -150,6 +150,7 @@ class SlurmEngine:
     """Submits tasks as job arrays, tracks them (squeue) and cancels them (scancel)."""
 
     name = "slurm"
+    stops_tasks = False  # Ctrl-C leaves the jobs running
 
     def __init__(self, settings: Any, *, sweep: str, results_dir: Path, env: dict[str, str] | None = None) -> None:
         require_slurm()
