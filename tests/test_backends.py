@@ -105,13 +105,15 @@ def wait_for(what: str, probe, *, timeout_s: float = TIMEOUT_S, procs=()):
     raise AssertionError(f"timed out waiting for {what}")
 
 
-def mid_run(cli: Cli, sweep: str, epoch: int = 1):
-    """A running run whose epoch `epoch` is checkpointed and whose next epoch trains."""
+def mid_run(cli: Cli, sweep: str, epoch: int | None = 1):
+    """A running run whose epoch `epoch` (None: any epoch) is checkpointed and whose next epoch
+    trains. Older checkpoints are pruned as training goes on: with epochs of under a second,
+    a probe for epoch 1 in particular can miss it."""
     from model.train import checkpoint_paths
 
     for rid, r in cli.runs(sweep).items():
         ckpts = [e for e, _ in checkpoint_paths(cli.results / "runs" / rid)]
-        if r["status"] == "running" and epoch in ckpts:
+        if r["status"] == "running" and (epoch in ckpts if epoch is not None else ckpts):
             return rid, r
     return None
 
@@ -292,7 +294,7 @@ def test_ray_ctrl_c_cancels_the_tasks(ray_cli, ray_head, work):
     grid = smoke_grid(work, "ray-interrupt", backend="ray", seed=22, epochs=40, ray={"address": ray_head.address},
                       tables={"one": {"include": [{"label": "LAW", "target": "none"}]}})
     p = ray_cli.start("run", str(grid))
-    wait_for("a run mid-way", lambda: mid_run(ray_cli, "ray-interrupt"), procs=[p])
+    wait_for("a run mid-way", lambda: mid_run(ray_cli, "ray-interrupt", epoch=None), procs=[p])
     pids = [int(r["pid"]) for r in ray_cli.runs("ray-interrupt").values() if r["status"] == "running" and r["pid"]]
     p.send_signal(signal.SIGINT)
     out, _ = p.communicate(timeout=300)

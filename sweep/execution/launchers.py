@@ -10,13 +10,14 @@ the worker and its data-loader children alike and a CUDA context never lives in 
 from __future__ import annotations
 
 import os
+import signal
 import subprocess
 import sys
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol
 
-from sweep.execution.protocol import DB_ENV
+from sweep.execution.protocol import DB_ENV, ENGINE_JOB_ENV
 from sweep.execution.slots import Slot
 from sweep.execution.worker import forked_main
 
@@ -68,8 +69,26 @@ class Launcher(Protocol):
         ...
 
 
+PR_SET_PDEATHSIG = 1
+
+
+def die_with_parent() -> None:
+    """In a child, before exec: SIGTERM when the process that started it dies."""
+    import ctypes
+
+    libc = ctypes.CDLL(None, use_errno=True)
+    libc.prctl(PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0)
+    if os.getppid() == 1:  # the parent died before prctl took effect
+        os.kill(os.getpid(), signal.SIGTERM)
+
+
 def spawn(argv: Sequence[str], *, env: dict[str, str], log_path: Path, cwd: Path | None = None) -> subprocess.Popen:
-    """Start `argv` in its own session (own process group) with stdout+stderr appended to log_path."""
+    """Start `argv` in its own session (own process group) with stdout+stderr appended to log_path.
+
+    On this machine a worker outlives a killed `sweep run` (its results are recorded all the
+    same). In a SLURM or Ray task it must not: the engine kills the task's agent, and would
+    otherwise leave its worker training, so there the worker gets SIGTERM when its agent dies
+    (it stops after its current step, and a requeued or retried task resumes the run)."""
     log_path.parent.mkdir(parents=True, exist_ok=True)
     with open(log_path, "ab", buffering=0) as log:
         return subprocess.Popen(
@@ -83,6 +102,7 @@ def spawn(argv: Sequence[str], *, env: dict[str, str], log_path: Path, cwd: Path
             # forwards SIGTERM to the whole group (the worker and anything it started).
             start_new_session=True,
             close_fds=True,
+            preexec_fn=die_with_parent if env.get(ENGINE_JOB_ENV) else None,
         )
 
 

@@ -13,7 +13,6 @@ same way.
 
 from __future__ import annotations
 
-import ctypes
 import os
 import signal
 import subprocess
@@ -21,12 +20,10 @@ import time
 from typing import Any
 
 from model.errors import InputError
+from sweep.execution.launchers import die_with_parent
 from sweep.execution.protocol import ENGINE_JOB_ENV
 from sweep.execution.slots import CPUS_ENV, thread_env
 from sweep.execution.tasks import TaskCommand
-
-PR_SET_PDEATHSIG = 1
-
 
 def require_ray() -> None:
     try:
@@ -44,18 +41,10 @@ def ray_task_id() -> str:
         return "?"
 
 
-def _die_with_parent() -> None:
-    """In the task's child, before exec: SIGTERM when the Ray worker that started it dies."""
-    libc = ctypes.CDLL(None, use_errno=True)
-    libc.prctl(PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0)
-    if os.getppid() == 1:  # the worker died before prctl took effect
-        os.kill(os.getpid(), signal.SIGTERM)
-
-
 def run_agent(command: TaskCommand, env: dict[str, str], grace_s: float = 60.0) -> int:
     """The body of a Ray task: its command (an agent for one run) as a child process; its exit status."""
     job = f"Ray task {ray_task_id()}"
-    proc = command.start({**os.environ, **env, ENGINE_JOB_ENV: job}, preexec_fn=_die_with_parent)
+    proc = command.start({**os.environ, **env, ENGINE_JOB_ENV: job}, preexec_fn=die_with_parent)
     try:
         # Polled: ray.cancel raises KeyboardInterrupt between two bytecodes of this thread, which
         # a blocking Popen.wait() (waitpid in C) would never reach.
