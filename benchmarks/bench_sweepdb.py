@@ -219,7 +219,7 @@ def bench(url: str, grid: Path, args: argparse.Namespace, work: Path) -> None:
 
     planned = [p for p in planned_from_specs(runs) if p.id in planned_ids]
     scheduler_load(url, planned, args.agents, args.load_s, work / "results")
-    status(f"{args.claims} completed, {args.agents} running (stopped since: cancelled)")
+    status(f"{args.claims} completed, {args.agents} cancelled when the scheduler stopped")
 
     rng = random.Random(0)
     some = ids[: min(len(ids), 2000)]

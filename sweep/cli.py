@@ -110,13 +110,6 @@ def _load(grid: Path):
     return spec, expand(spec)
 
 
-def _statuses(db: Any, sweep: str | None = None) -> dict[str, str]:
-    df = db.runs(sweep)
-    if df is None or len(df) == 0:
-        return {}
-    return {str(i): str(s) for i, s in zip(df["id"], df["status"])}
-
-
 @app.command()
 def run(
     grid: Annotated[Path, typer.Argument(help="the grid YAML file")],

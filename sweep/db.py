@@ -815,18 +815,6 @@ class ResultsDB:
         with self._read() as conn:
             return pd.read_sql(q.order_by(Run.seed, Run.id), conn, dtype={"pid": "Int64"})
 
-    def runs_by_id(self, run_ids: Iterable[str]) -> pd.DataFrame:
-        """The runs table's rows of `run_ids` (those that exist), ordered by seed then id."""
-        import pandas as pd
-
-        ids = list(run_ids)
-        q = select(Run.__table__).order_by(Run.seed, Run.id)
-        with self._read() as conn:
-            frames = [pd.read_sql(q.where(Run.id.in_(chunk)), conn, dtype={"pid": "Int64"}) for chunk in _chunks(ids)]
-        if not frames:
-            return pd.DataFrame(columns=[c.name for c in Run.__table__.columns])
-        return pd.concat(frames, ignore_index=True)
-
     def run_states(self, sweep: str | None = None, *, ids: Iterable[str] | None = None) -> list[dict[str, Any]]:
         """The runs table's rows without their configurations (what `sweep status` and a
         scheduler's refresh read: states, claims, heartbeats, progress) as plain dicts, of one

@@ -831,17 +831,39 @@ class RunSpec:
 # --------------------------------------------------------------------------------------------
 
 
-_PLAIN = frozenset({int, str, bool, type(None)})  # kept as they are, inline: no call per leaf
+# Kept as they are, inline: a configuration is mostly leaves, and a call per leaf is what a
+# 10,000-run grid pays for most. Floats are normalised (_finite).
+_PLAIN = frozenset({int, str, bool, type(None)})
+_SCALAR = _PLAIN | {float}
 
 
 def _normalise(value: Any) -> Any:
+    """The canonical form of a configuration: a validated RunConfig (or a part of it), walked
+    through its fields at once, or its to_dict(). Keys sorted, tuples as lists, -0.0 as 0.0,
+    a non-finite number an InputError."""
+    if hasattr(type(value), "__dataclass_fields__"):
+        return {name: v if type(v := getattr(value, name)) in _PLAIN else
+                (_finite(v) if type(v) is float else _normalise(v))
+                for name in _sorted_fields(type(value))}
     if isinstance(value, dict):
-        return {k: v if type(v := value[k]) in _PLAIN else _normalise(v) for k in sorted(value)}
+        return {k: v if type(v := value[k]) in _PLAIN else (_finite(v) if type(v) is float else _normalise(v))
+                for k in sorted(value)}
     if isinstance(value, (list, tuple)):
-        return [v if type(v) in _PLAIN else _normalise(v) for v in value]
+        return [v if type(v) in _PLAIN else (_finite(v) if type(v) is float else _normalise(v)) for v in value]
     if isinstance(value, float):
         return _finite(value)
     return value
+
+
+@functools.cache
+def _sorted_fields(cls: type) -> tuple[str, ...]:
+    return tuple(sorted(f.name for f in dataclasses.fields(cls)))
+
+
+def _finite(value: float) -> float:
+    if not math.isfinite(value):
+        raise InputError(f"non-finite number {value!r} in a run configuration")
+    return 0.0 if value == 0 else value  # -0.0 and 0.0 are one setting
 
 
 def canonical_config(d: Mapping[str, Any]) -> dict[str, Any]:
@@ -857,36 +879,11 @@ def canonical_config(d: Mapping[str, Any]) -> dict[str, Any]:
 
 
 def _canonical_of_config(cfg: RunConfig) -> dict[str, Any]:
-    """canonical_config of a validated RunConfig."""
+    """canonical_config of a validated RunConfig: its fields walked once, except for the
+    baseline, whose target and text settings are replaced first."""
     if cfg.uses_alignment:
-        return _canonical_walk(cfg)
+        return _normalise(cfg)
     return _canonical_from_complete(cfg.to_dict())
-
-
-@functools.cache
-def _sorted_fields(cls: type) -> tuple[str, ...]:
-    return tuple(sorted(f.name for f in dataclasses.fields(cls)))
-
-
-def _canonical_walk(value: Any) -> Any:
-    """_normalise(value.to_dict()) for a validated RunConfig or a part of it, in one walk
-    instead of two (a 10,000-run grid canonicalises 10,000 configurations); ints, strings
-    and the like are kept inline, without a call each."""
-    if hasattr(type(value), "__dataclass_fields__"):
-        return {name: v if type(v := getattr(value, name)) in _PLAIN else
-                (_finite(v) if type(v) is float else _canonical_walk(v))
-                for name in _sorted_fields(type(value))}
-    if isinstance(value, (list, tuple)):
-        return [v if type(v) in _PLAIN else (_finite(v) if type(v) is float else _canonical_walk(v)) for v in value]
-    if isinstance(value, dict):
-        return {k: _canonical_walk(value[k]) for k in sorted(value)}
-    return _normalise(value)
-
-
-def _finite(value: float) -> float:
-    if not math.isfinite(value):
-        raise InputError(f"non-finite number {value!r} in a run configuration")
-    return 0.0 if value == 0 else value  # -0.0 and 0.0 are one setting
 
 
 def _canonical_from_complete(out: dict[str, Any]) -> dict[str, Any]:
@@ -907,9 +904,6 @@ def _copy_plain(value: Any) -> Any:
     if isinstance(value, list):
         return [v if type(v) in _SCALAR else _copy_plain(v) for v in value]
     return value
-
-
-_SCALAR = frozenset({int, float, str, bool, type(None)})
 
 
 def canonical_json(canonical: Mapping[str, Any]) -> str:

@@ -105,6 +105,20 @@ def wait_for(what: str, probe, *, timeout_s: float = TIMEOUT_S, procs=()):
     raise AssertionError(f"timed out waiting for {what}")
 
 
+def run_smoke_to_the_end(cli: Cli, grid: Path, sweep: str) -> tuple[str, dict[str, dict]]:
+    """`sweep run GRID` of a four-run smoke grid: it exits 0 without a traceback, and every run
+    is completed, each claimed once. Its output and the runs."""
+    done = cli.run("run", str(grid))
+    out = done.stdout + done.stderr
+    assert done.returncode == 0, out
+    assert "Traceback" not in out
+    runs = cli.runs(sweep)
+    assert len(runs) == 4
+    assert {r["status"] for r in runs.values()} == {"completed"}, runs
+    assert [r["attempts"] for r in runs.values()] == [1, 1, 1, 1]  # each claimed once
+    return out, runs
+
+
 def mid_run(cli: Cli, sweep: str, epoch: int | None = 1):
     """A running run whose epoch `epoch` (None: any epoch) is checkpointed and whose next epoch
     trains. Older checkpoints are pruned as training goes on: with epochs of under a second,
@@ -159,14 +173,7 @@ SLURM_TASK = {"time_min": 20, "cpus_per_run": 1, "mem_gb": 1.5, "array_paralleli
 
 def test_slurm_smoke_grid_completes_each_run_claimed_once(slurm_cli, work):
     grid = smoke_grid(work, "slurm-smoke", backend="slurm", seed=0, slurm=SLURM_TASK)
-    done = slurm_cli.run("run", str(grid))
-    out = done.stdout + done.stderr
-    assert done.returncode == 0, out
-    assert "Traceback" not in out
-    runs = slurm_cli.runs("slurm-smoke")
-    assert len(runs) == 4
-    assert {r["status"] for r in runs.values()} == {"completed"}, runs
-    assert [r["attempts"] for r in runs.values()] == [1, 1, 1, 1]  # each claimed once
+    out, runs = run_smoke_to_the_end(slurm_cli, grid, "slurm-smoke")
     # submitit's folder per array task, ARRAY_TASK, under results/slurm/.
     tasks = sorted(p.name for p in (slurm_cli.results / "slurm").iterdir() if p.is_dir() and "_" in p.name)
     arrays = {t.split("_")[0] for t in tasks}
@@ -251,14 +258,7 @@ def ray_cli(work, ray_head) -> Cli:
 
 def test_ray_smoke_grid_completes_each_run_claimed_once(ray_cli, ray_head, work):
     grid = smoke_grid(work, "ray-smoke", backend="ray", seed=20, ray={"address": ray_head.address, "cpus_per_run": 1})
-    done = ray_cli.run("run", str(grid))
-    out = done.stdout + done.stderr
-    assert done.returncode == 0, out
-    assert "Traceback" not in out
-    runs = ray_cli.runs("ray-smoke")
-    assert len(runs) == 4
-    assert {r["status"] for r in runs.values()} == {"completed"}, runs
-    assert [r["attempts"] for r in runs.values()] == [1, 1, 1, 1]
+    out, _ = run_smoke_to_the_end(ray_cli, grid, "ray-smoke")
     assert "4 Ray task(s)" in out
 
 

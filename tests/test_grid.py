@@ -235,14 +235,14 @@ def test_the_one_walk_canonical_form_is_the_normalised_to_dict() -> None:
     """Large grids canonicalise each row in one walk over the validated config; it must give
     exactly what normalising its to_dict() gives (the run ids depend on it)."""
     from model.config import RunConfig
-    from sweep.grid import _canonical_walk, _normalise
+    from sweep.grid import _normalise
 
     for d in ({"target": "scene_graph", "lambda_sg": 0.1},
               {"target": "caption", "lambda_sg": 0.2, "lambda_temp": -0.0, "train": {"lr": 1e-4, "epochs": 3},
                "scene_graph": {"max_range_m": 40, "heading_same_deg": 25}, "data": {"image_width": 96}},
               {"target": "scene_graph", "lambda_temp": 0.3, "text": {"encoder": "minilm"}}):
         cfg = RunConfig.from_dict(d).validate()
-        walked, normalised = _canonical_walk(cfg), _normalise(cfg.to_dict())
+        walked, normalised = _normalise(cfg), _normalise(cfg.to_dict())
         assert walked == normalised
         assert json.dumps(walked) == json.dumps(normalised)  # the same key order, -0.0 as 0.0
 

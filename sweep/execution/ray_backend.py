@@ -46,12 +46,8 @@ def run_agent(command: TaskCommand, env: dict[str, str], grace_s: float = 60.0) 
     job = f"Ray task {ray_task_id()}"
     proc = command.start({**os.environ, **env, ENGINE_JOB_ENV: job}, preexec_fn=die_with_parent)
     try:
-        # Polled: ray.cancel raises KeyboardInterrupt between two bytecodes of this thread, which
-        # a blocking Popen.wait() (waitpid in C) would never reach.
-        while (rc := proc.poll()) is None:
-            time.sleep(0.2)
-        return rc
-    except BaseException:  # ray.cancel raises KeyboardInterrupt here: stop the run cleanly
+        return proc.wait()
+    except BaseException:  # an interrupt or an error here: stop the agent (and its run) cleanly
         proc.send_signal(signal.SIGTERM)
         try:
             proc.wait(timeout=grace_s)

@@ -478,16 +478,15 @@ def main(argv: list[str] | None = None) -> int:
     started = time.monotonic()
     parser = build_parser()
     args = parser.parse_args(argv)
-    if args.command == "run" and (args.trial is None) != (args.study is None):
-        parser.error("--study and --trial go together")
     if args.command == "run":
+        if (args.trial is None) != (args.study is None):
+            parser.error("--study and --trial go together")
         args.db = args.db or os.environ.get(DB_ENV)
         if not args.db:
             parser.error(f"the results database: give --db URL or set ${DB_ENV}")
-    if args.command == "prepare" and args.sweep is not None and not args.db:
-        args.db = os.environ.get(DB_ENV) or None
-    if args.command == "run":
         return run_worker(args, started)
+    if args.sweep is not None and not args.db:
+        args.db = os.environ.get(DB_ENV) or None
     return prepare_all(args)
 
 
