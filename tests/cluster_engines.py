@@ -8,6 +8,7 @@ skips it elsewhere, in both cases saying why.
 from __future__ import annotations
 
 import os
+import secrets
 import shutil
 import signal
 import socket
@@ -96,6 +97,14 @@ def ray_head(tmp_path_factory: pytest.TempPathFactory):
     temp = Path(f"/tmp/sgray{port}")
     temp.mkdir(exist_ok=True)
     log = tmp_path_factory.mktemp("ray") / "head.log"
+    # Ray 2.61 and later refuse to start a cluster without an authentication token. The head
+    # gets one of its own through the environment, and so does every client of it started by
+    # this session (the `sweep` commands under test, `ray status`), as a user's shell would
+    # hold RAY_AUTH_TOKEN; Ray's default token file in the home folder is left alone. Earlier
+    # versions ignore both variables.
+    auth = {"RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN": secrets.token_hex(32)}
+    saved = {k: os.environ.get(k) for k in auth}
+    os.environ.update(auth)
     with open(log, "wb") as out:
         proc = subprocess.Popen(
             [ray_cli, "start", "--head", "--block", f"--port={port}", "--node-ip-address=127.0.0.1",
@@ -107,6 +116,11 @@ def ray_head(tmp_path_factory: pytest.TempPathFactory):
     address = f"127.0.0.1:{port}"
 
     def stop() -> None:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
         for sig, wait_s in ((signal.SIGTERM, 30), (signal.SIGKILL, 10)):
             try:
                 os.killpg(proc.pid, sig)
