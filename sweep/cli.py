@@ -8,6 +8,7 @@
     sweep cancel [GRID | --sweep NAME] [--db URL]
     sweep report [GRID | --sweep NAME] [--db URL] [--out DIR] [--latex] [--markdown] [--csv] [--no-figures]
     sweep search GRID [--trials N] [--parallel P] [--confirm K] [--db URL] [--jobs N] [--json]
+                      [--backend local|slurm|ray]
 
 `status` and `report` read the sweep named by GRID or --sweep NAME; with neither, ./grid.yaml
 where it exists, else the database's only sweep; else `status` lists the sweeps and `report`
@@ -184,7 +185,10 @@ def agent(
         url = resolve_db_url(db, results_dir)
         database = open_db(url, create=spec is not None)
         if spec is None:
-            executor, planned = planned_from_database(database, sweep)
+            from sweep.search.pruning import registered_trial_args
+
+            # A search's trials on an engine: the task's agent prunes its run as its trial.
+            executor, planned = planned_from_database(database, sweep, worker_args=registered_trial_args)
         backend = _backend(backend, spec.executor if spec is not None else executor, detach)
     except InputError as exc:
         raise fail(str(exc)) from None
@@ -522,6 +526,9 @@ def search(
     json_out: Annotated[bool, typer.Option("--json", help="machine-readable output on stdout")] = False,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="print only problems and the final line")] = False,
     launch: Annotated[str, typer.Option("--launch", help="how workers start: 'fork' or 'exec' (as for `sweep run`)")] = "fork",
+    backend: Annotated[Optional[str], typer.Option("--backend", help="where trials train: local, or slurm / ray: "
+                                                   "an agent task per trial run, this process asks and tells; "
+                                                   "default: executor.backend")] = None,
 ) -> None:
     """Optuna search over the alignment weights of GRID's `search:` block; every trial is a run."""
     import optuna
@@ -537,9 +544,7 @@ def search(
         spec, runs = _load(grid)
         if spec.search is None:
             raise InputError(f"{grid}: the grid has no `search:` block (see docs/grid.md, Search)")
-        if spec.executor.backend != "local":
-            _err_console().print(f"note: `sweep search` trains its trials on this machine; executor.backend "
-                                 f"{spec.executor.backend} applies to `sweep run`", markup=False, highlight=False)
+        backend = _backend(backend, spec.executor, detach=False)
         url = resolve_db_url(db, results_dir)
         database = open_db(url, create=True)
         # The grid's sweep row: warm start reads its runs, --confirm adds a table to it. An
@@ -563,10 +568,14 @@ def search(
 
     try:
         job = Search(spec, database, settings, lambda: make_reporter(console, quiet=quiet, stale_after_s=ex.stale_after_s),
-                     n_trials=trials, n_parallel=parallel, note=note)
+                     n_trials=trials, n_parallel=parallel, note=note, backend=backend)
         outcome = job.run(confirm=confirm)
     except InputError as exc:
         raise fail(str(exc)) from None
+    except RuntimeError as exc:  # the engine refused the submission (sbatch's or Ray's reason)
+        raise fail(str(exc), code=1) from None
+    except KeyboardInterrupt:  # outside the watch (which stops the trials' runs): nothing is lost
+        raise fail("interrupted: `sweep search` again continues", code=130) from None
     study = optuna.load_study(study_name=spec.search.study, storage=optuna_storage(url))
     if json_out:
         print(json.dumps({**outcome.to_dict(), "study_trials": describe_trials(study)}, indent=2))

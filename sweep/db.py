@@ -901,9 +901,10 @@ class ResultsDB:
         return json.loads(text) if text is not None else None
 
     def sweep_runs(self, sweep: str, *, table_order: Sequence[str] = ()) -> list[dict[str, Any]]:
-        """The sweep's runs as an agent trains them, from the database alone: id, config, seed and
-        "table: row" labels, seed-major, then in table order (`table_order`, else by name) and
-        row order, each run once, where it first appears."""
+        """The sweep's runs as an agent trains them, from the database alone: id, config, seed,
+        "table: row" labels and each table's (first) row index for the run, seed-major, then in
+        table order (`table_order`, else by name) and row order, each run once, where it first
+        appears."""
         q = (select(Run.id, Run.config_json, Run.seed, Membership.table_name, Membership.row_label,
                     Membership.row_index)
              .join(Membership, Membership.run_id == Run.id).where(Membership.sweep == sweep))
@@ -915,8 +916,10 @@ class ResultsDB:
         for r in rows:
             run = out.get(r.id)
             if run is None:
-                run = out[r.id] = {"id": r.id, "config": json.loads(r.config_json), "seed": r.seed, "labels": []}
+                run = out[r.id] = {"id": r.id, "config": json.loads(r.config_json), "seed": r.seed, "labels": [],
+                                   "rows": {}}
             run["labels"].append(f"{r.table_name}: {r.row_label}")
+            run["rows"].setdefault(r.table_name, r.row_index)
         return list(out.values())
 
     def memberships(self, sweep: str) -> pd.DataFrame:

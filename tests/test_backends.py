@@ -11,11 +11,14 @@ server fixture is there. Each engine task is an agent for one run. What each tes
 - SLURM: `sweep cancel` stops the running runs and the pending tasks; a rerun finishes them;
 - Ray: the smoke grid completes, each run claimed once;
 - Ray: the Ray worker process of a run killed with SIGKILL: the run is re-queued and resumed;
-- Ray: Ctrl-C cancels the tasks, no run is left running, no agent is left alive.
+- Ray: Ctrl-C cancels the tasks, no run is left running, no agent is left alive;
+- Ray: `sweep search --backend ray` trains each trial's run as a task, tells every trial, and
+  the task's worker reports its validations to its trial (pruning works there).
 """
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -41,7 +44,7 @@ def work(tmp_path_factory) -> Path:
 
 
 def smoke_grid(work: Path, name: str, *, backend: str, seed: int, epochs: int = 2, tables: dict | None = None,
-               **executor) -> Path:
+               search: dict | None = None, **executor) -> Path:
     """The smoke grid on one seed. Each test takes a seed of its own: a run's id is its
     configuration, and the tests share a results folder, so two tests on one seed would share
     runs (and the second would find the first's checkpoints)."""
@@ -49,6 +52,8 @@ def smoke_grid(work: Path, name: str, *, backend: str, seed: int, epochs: int = 
     g["name"] = name
     if tables is not None:
         g["tables"] = tables
+    if search is not None:
+        g["search"] = search
     g["seeds"] = [seed]
     g["train"] = {**g["train"], "epochs": epochs}
     g["executor"] = {"stale_after_s": 60, "max_attempts": 2, "backend": backend, **executor}
@@ -74,8 +79,11 @@ class Cli:
                               cwd=self.work, env=self.env(), timeout=timeout)
 
     def start(self, *args: str) -> subprocess.Popen:
+        # SIGINT as a terminal's foreground job has it: a shell starts background jobs (a CI
+        # runner's pytest among them) with SIGINT ignored, and Python keeps an ignored SIGINT.
         return subprocess.Popen(self.argv(*args, "--results-dir", str(self.results)), stdout=subprocess.PIPE,
-                                stderr=subprocess.STDOUT, text=True, cwd=self.work, env=self.env())
+                                stderr=subprocess.STDOUT, text=True, cwd=self.work, env=self.env(),
+                                preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
 
     def runs(self, sweep: str) -> dict[str, dict]:
         from sweep.db import ResultsDB
@@ -304,3 +312,27 @@ def test_ray_ctrl_c_cancels_the_tasks(ray_cli, ray_head, work):
     assert any(r["status"] == "cancelled" for r in runs.values())
     assert not [pid for pid in pids if alive(pid)]
     assert "cancelled" in out
+
+
+def test_ray_search_trains_each_trial_as_a_task_and_tells_it(ray_cli, ray_head, work):
+    grid = smoke_grid(work, "ray-search", backend="local", seed=23, ray={"address": ray_head.address, "cpus_per_run": 1},
+                      tables={"one": {"include": [{"label": "LAW", "target": "none"}]}},
+                      search={"targets": ["scene_graph"], "lambda_sg": {"low": 0.01, "high": 1.0, "log": True},
+                              "objective": "l2", "pruner": "median", "n_trials": 3, "n_parallel": 2,
+                              "seeds": [23], "warm_start": False})
+    done = ray_cli.run("search", str(grid), "--backend", "ray", "--json")  # --backend wins over the grid's local
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert "Traceback" not in done.stderr
+    assert "Ray task(s)" in done.stderr
+    outcome = json.loads(done.stdout)
+    assert [t["state"] for t in outcome["trials"]] == ["COMPLETE"] * 3
+    runs = ray_cli.runs("ray-search-search")  # the study's sweep: a run per trial, each trained once
+    assert len(runs) == 3 and {r["status"] for r in runs.values()} == {"completed"}
+    assert [r["attempts"] for r in runs.values()] == [1, 1, 1]
+    assert len(list((ray_cli.results / "ray" / "ray-search-search").glob("task-*.log"))) == 3
+    import optuna
+
+    study = optuna.load_study(study_name="ray-search-search", storage=ray_cli.db_url)
+    # Each task's worker got its trial from the database and reported every validation epoch.
+    assert [sorted(t.intermediate_values) for t in study.trials] == [[1, 2]] * 3, \
+        [t.intermediate_values for t in study.trials]

@@ -257,3 +257,46 @@ def test_an_engine_task_never_submits_tasks_of_its_own(tmp_path):
                                    "--backend", "slurm"], env={ENGINE_JOB_ENV: "SLURM job 7_1"})
     assert res.exit_code == 2
     assert "this is a task of SLURM job 7_1" in res.output
+
+
+def test_driver_gives_the_runs_refill_adds_a_task_each_once_runs_have_ended(tmp_path):
+    """A search on an engine: its next trials' runs join the sweep while the first ones train,
+    and each gets a task as soon as an earlier run has ended (not after the whole batch)."""
+    spec = load_grid_text(GRID)
+    runs = expand(spec)
+    database = ResultsDB(f"sqlite:///{tmp_path / 'results.db'}")
+    database.register_sweep(spec, runs[:2])
+    first = [PlannedRun(id=r.id, config=r.config, seed=r.seed) for r in runs[:2]]
+    seen_at_refill: list[dict[str, str]] = []
+
+    def refill():
+        seen_at_refill.append(database.statuses([r.id for r in runs[:2]]))
+        if len(seen_at_refill) > 1:
+            return []
+        database.add_runs("cluster", [(r, list(r.memberships)) for r in runs[2:]])
+        return [PlannedRun(id=r.id, config=r.config, seed=r.seed) for r in runs[2:]]
+
+    engine = StandInEngine(database, [["complete", "complete"], ["complete", "complete"]])
+    from sweep.execution.remote import agent_commands
+
+    outcome = drive(database, "cluster", first, engine, Notes(),
+                    DriverSettings(stale_after_s=60, max_attempts=3, refresh_s=0.01),
+                    agent_commands("cluster", tmp_path), refill=refill)
+    assert [len(r) for r in engine.rounds] == [2, 2]
+    assert sorted(engine.rounds[1]) == sorted(r.id for r in runs[2:])  # the refill's runs, nothing else
+    assert set(seen_at_refill[0].values()) == {"completed"}  # asked only once runs had ended
+    assert outcome.statuses == {r.id: "completed" for r in runs}
+    assert outcome.exit_code == 0
+    database.close()
+
+
+def test_an_engine_tasks_agent_prunes_a_search_run_as_its_trial():
+    """Read from the database alone, a pruned search's run carries `--study NAME --trial N`
+    (its row of the study's sweep); any other sweep's run carries nothing."""
+    from sweep.search.pruning import registered_trial_args, worker_trial_args
+
+    study = {"name": "s-search", "kind": "search", "search": {"pruner": "median"}}
+    assert registered_trial_args(study, {"trials": 7}) == tuple(worker_trial_args("s-search", 7))
+    assert registered_trial_args({**study, "search": {"pruner": "none"}}, {"trials": 7}) == ()
+    assert registered_trial_args({"name": "grid", "tables": []}, {"t": 0}) == ()
+    assert registered_trial_args(study, {"search_confirm": 1}) == ()

@@ -12,10 +12,10 @@ which is what a SLURM array task or a Ray task runs: `sweep agent --sweep NAME -
 from __future__ import annotations
 
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from model.errors import InputError
 from sweep.execution.scheduler import PlannedRun, SweepSettings
@@ -47,9 +47,13 @@ def planned_from_specs(runs: Sequence["RunSpec"]) -> list[PlannedRun]:
                        labels=tuple(f"{m.table}: {m.row_label}" for m in r.memberships)) for r in runs]
 
 
-def planned_from_database(db: "ResultsDB", sweep: str) -> tuple["ExecutorSettings", list[PlannedRun]]:
+def planned_from_database(db: "ResultsDB", sweep: str, *,
+                          worker_args: Callable[[Mapping[str, Any], Mapping[str, int]], tuple[str, ...]] | None = None,
+                          ) -> tuple["ExecutorSettings", list[PlannedRun]]:
     """The sweep's executor settings and runs as they were registered; InputError when the
-    database does not hold the sweep."""
+    database does not hold the sweep. `worker_args(sweep_spec, rows)` gives a run's extra
+    worker arguments from the stored sweep and the run's row index per table (a search
+    trial's, for pruning)."""
     from sweep.grid import ExecutorSettings
 
     spec = db.sweep_spec(sweep)
@@ -59,7 +63,8 @@ def planned_from_database(db: "ResultsDB", sweep: str) -> tuple["ExecutorSetting
                          "`sweep run GRID` or `sweep agent GRID` registers it")
     executor = ExecutorSettings.from_dict(spec.get("executor") or {})
     table_order = [t.get("name") for t in spec.get("tables", [])]
-    runs = [PlannedRun(id=r["id"], config=r["config"], seed=r["seed"], labels=tuple(r["labels"]))
+    runs = [PlannedRun(id=r["id"], config=r["config"], seed=r["seed"], labels=tuple(r["labels"]),
+                       worker_args=worker_args(spec, r["rows"]) if worker_args is not None else ())
             for r in db.sweep_runs(sweep, table_order=table_order)]
     return executor, runs
 

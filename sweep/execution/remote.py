@@ -73,10 +73,13 @@ def retried(row: RunRow) -> bool:
 
 
 def drive(db: Any, sweep: str, runs: Sequence[PlannedRun], engine: Engine, reporter: Any,
-          settings: DriverSettings, task_commands: Callable[[list[str]], list[TaskCommand]]) -> SweepOutcome:
+          settings: DriverSettings, task_commands: Callable[[list[str]], list[TaskCommand]], *,
+          refill: Callable[[], Sequence[PlannedRun]] | None = None) -> SweepOutcome:
     """Submit a task per unfinished run and watch until each run ends (or, detached, return).
 
-    `task_commands(run_ids)` gives the commands of the tasks that train those runs (one each)."""
+    `task_commands(run_ids)` gives the commands of the tasks that train those runs (one each).
+    `refill()`, called whenever runs have ended, gives more runs to train (a search's next
+    trials, registered in the sweep already): each gets a task at once."""
     t0 = time.monotonic()
     by_id = {r.id: r for r in runs}
     order = [r.id for r in runs]
@@ -112,6 +115,7 @@ def drive(db: Any, sweep: str, runs: Sequence[PlannedRun], engine: Engine, repor
         return any(r.status == "cancelled" and r.error == CANCEL_NOTE and (rid, r.attempts) not in marked_before
                    for rid, r in rows.items() if rid in by_id)
 
+    settled = {rid for rid in order if rows.get(rid) and rows[rid].status in FINISHED}  # refill has seen them
     idle_rounds = 0
     finished_at_round = sum(1 for rid in order if rows.get(rid) and rows[rid].status in FINISHED)
     try:
@@ -135,6 +139,19 @@ def drive(db: Any, sweep: str, runs: Sequence[PlannedRun], engine: Engine, repor
                     elif seen.get(rid, ("",))[0] == "running":
                         reporter.exited(by_id[rid], row, 0, False)
                     seen[rid] = now
+            if refill is not None and any(rows[rid].status in FINISHED for rid in order
+                                          if rid in rows and rid not in settled):
+                settled.update(rid for rid in order if rid in rows and rows[rid].status in FINISHED)
+                more = [r for r in refill() if r.id not in by_id]
+                if more:
+                    by_id.update((r.id, r) for r in more)
+                    order.extend(r.id for r in more)
+                    rows = read_runs(db, sweep)
+                    new = [r.id for r in more if rows.get(r.id) and rows[r.id].status in CLAIMABLE]
+                    if new:
+                        what = engine.submit(task_commands(new))
+                        reporter.note(f"submitted {what} for {len(new)} more run(s)")
+                    seen.update((r.id, (rows[r.id].status, rows[r.id].attempts)) for r in more if r.id in rows)
             reporter.refresh(rows, {})
             if cancelled_by_hand(rows):
                 outcome.interrupted = True
@@ -253,9 +270,13 @@ def prepare_shared_data(configs: Sequence[dict], results_dir: Path, *, progress:
 def run_on_engine(database: Any, sweep: str, executor: Any, planned: Sequence[PlannedRun], *, backend: str,
                   db_url: str, results_dir: Path, reporter: Any, detach: bool, retry_failed: bool = False,
                   retry_diverged: bool = False, progress: bool = False,
-                  task_commands: Callable[[list[str]], list[TaskCommand]] | None = None) -> SweepOutcome:
+                  task_commands: Callable[[list[str]], list[TaskCommand]] | None = None,
+                  refill: Callable[[], Sequence[PlannedRun]] | None = None,
+                  prepare_configs: Sequence[dict] = ()) -> SweepOutcome:
     """`--backend slurm|ray`: prepare here, submit an agent task per claimable run, watch (or
-    detach). `executor` is the sweep's ExecutorSettings."""
+    detach). `executor` is the sweep's ExecutorSettings; `refill` as for drive();
+    `prepare_configs` are prepared with the claimable runs' shared data (a search's every
+    target, for the trials still to come)."""
     order = [r.id for r in planned]
     retry_from = [st for st, on in (("failed", retry_failed), ("diverged", retry_diverged)) if on]
     if retry_from:
@@ -272,7 +293,7 @@ def run_on_engine(database: Any, sweep: str, executor: Any, planned: Sequence[Pl
     try:
         if todo:
             reporter.note(f"preparing shared data for {len(todo)} run(s)")
-            rc = prepare_shared_data([r.config for r in todo], results_dir, progress=progress)
+            rc = prepare_shared_data([r.config for r in todo] + list(prepare_configs), results_dir, progress=progress)
             if rc != 0:
                 outcome = SweepOutcome(sweep=sweep, slots=[], statuses={}, trained=[], prepare_returncode=rc)
                 reporter.note(f"preparation failed (exit {rc}); nothing was submitted")
@@ -282,6 +303,6 @@ def run_on_engine(database: Any, sweep: str, executor: Any, planned: Sequence[Pl
         commands = task_commands or agent_commands(sweep, results_dir, log_dir=log_dir)
         settings = DriverSettings(stale_after_s=executor.stale_after_s, max_attempts=executor.max_attempts,
                                   detach=detach)
-        return drive(database, sweep, planned, engine, reporter, settings, commands)
+        return drive(database, sweep, planned, engine, reporter, settings, commands, refill=refill)
     finally:
         engine.close()

@@ -29,7 +29,7 @@ from sweep.grid import Membership, RunSpec, SearchSpec, SweepSpec, run_id_for
 from sweep.search.objectives import last_val_values, objective_values
 from sweep.search.pruning import worker_trial_args
 from sweep.search.space import Setting, canonical_setting, run_config, setting_from_params, setting_runs, suggest
-from sweep.search.study import OBJECTIVES, open_study, search_block
+from sweep.search.study import OBJECTIVES, TRIALS_TABLE, open_study, search_block
 from sweep.search.warm_start import warm_start
 
 if TYPE_CHECKING:
@@ -37,7 +37,6 @@ if TYPE_CHECKING:
 
     from sweep.db import ResultsDB
 
-TRIALS_TABLE = "trials"  # the study's sweep: one row per trial
 CONFIRM_TABLE = "search_confirm"  # the grid's sweep: the best settings on seeds the search never saw
 
 
@@ -158,7 +157,7 @@ class Search:
     def __init__(self, spec: SweepSpec, db: "ResultsDB", settings: SweepSettings, reporter: ReporterFactory, *,
                  n_trials: int | None = None, n_parallel: int | None = None, gpus: Sequence[str] | None = None,
                  note: Callable[[str], None] | None = None, install_signal_handlers: bool = True,
-                 scheduler_options: Mapping[str, Any] | None = None) -> None:
+                 scheduler_options: Mapping[str, Any] | None = None, backend: str = "local") -> None:
         self.spec = spec
         self.search = search_block(spec)
         self.db = db
@@ -176,6 +175,9 @@ class Search:
         self._prune = self.search.pruner != "none"
         # Passed on to every SweepScheduler (worker_argv, prepare_argv: other workers, in tests).
         self.scheduler_options = dict(scheduler_options or {})
+        # local: this machine's slots train the trials; slurm, ray: the engine's agent tasks do,
+        # and this process asks, submits, watches the database and tells.
+        self.backend = backend
 
     # --- parallelism
 
@@ -190,6 +192,8 @@ class Search:
         want = self._n_parallel if self._n_parallel is not None else self.search.n_parallel
         if want < 1:
             raise InputError(f"--parallel must be at least 1, got {want}")
+        if self.backend != "local":
+            return want  # the engine holds its tasks until it has room for them
         return max(1, min(want, self.slots_available() // max(1, len(self.search.seeds))))
 
     # --- trials
@@ -276,12 +280,27 @@ class Search:
         return out
 
     def _schedule(self, sweep: str, planned: Sequence[PlannedRun], **options: Any) -> SweepOutcome:
+        if self.backend != "local":
+            return self._submit(sweep, planned, refill=options.get("refill"),
+                                prepare_configs=options.get("prepare_configs", ()))
         # A pruned run's worker reports to its trial through Optuna: imported once, in the fork server.
         preload = ("optuna", "sweep.search.pruning") if self._prune else ()
         sched = SweepScheduler(self.db, sweep, planned, self.settings, self.reporter(), gpus=self.gpus,
                                install_signal_handlers=self.install_signal_handlers, preload=preload,
                                **{**self.scheduler_options, **options})
         return sched.run()
+
+    def _submit(self, sweep: str, planned: Sequence[PlannedRun], *,
+                refill: Callable[[], list[PlannedRun]] | None, prepare_configs: Sequence[dict]) -> SweepOutcome:
+        """The runs on the engine: an agent task per claimable run of `sweep` (the study's or, to
+        confirm, the grid's), more as `refill` asks for them. A task's agent reads its run's trial
+        from the database (trial_worker_args), so a pruned search prunes there too."""
+        from sweep.execution.remote import run_on_engine
+
+        return run_on_engine(self.db, sweep, self.spec.executor, planned, backend=self.backend,
+                             db_url=self.settings.db_url, results_dir=self.settings.results_dir,
+                             reporter=self.reporter(), detach=False, progress=self.settings.progress,
+                             refill=refill, prepare_configs=prepare_configs)
 
     def _planned(self, records: Sequence[TrialRecord]) -> list[PlannedRun]:
         """The unfinished runs of `records`' trials, as the scheduler takes them."""

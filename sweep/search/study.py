@@ -20,6 +20,7 @@ if TYPE_CHECKING:
 
 
 STUDY_ATTR = "sgsweep"  # study user attr: how the search is set up (read by workers)
+TRIALS_TABLE = "trials"  # the study's sweep: one row per trial, its index the trial number
 
 
 OBJECTIVES: dict[str, tuple[str, ...]] = {
