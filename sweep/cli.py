@@ -3,7 +3,7 @@
     sweep run GRID [--dry-run] [--json] [--db URL] [--jobs N] [--retry-failed]
                    [--retry-diverged] [--results-dir DIR] [--quiet] [--backend local|slurm|ray] [--detach]
     sweep agent [GRID | --sweep NAME] [--db URL] [--jobs N] [--results-dir DIR]
-                [--max-runs K] [--idle-exit SECONDS] [--backend local|slurm|ray] [--detach]
+                [--max-runs K] [--idle-exit SECONDS] [--backend local|slurm|ray] [--detach] [--table NAME]
     sweep status [GRID | --sweep NAME] [--db URL] [--json]
     sweep cancel [GRID | --sweep NAME] [--db URL]
     sweep report [GRID | --sweep NAME] [--db URL] [--out DIR] [--latex] [--markdown] [--csv] [--no-figures]
@@ -172,10 +172,12 @@ def agent(
     backend: Annotated[Optional[str], typer.Option("--backend", help="local (this machine), or slurm / ray: submit "
                                                    "one agent task per claimable run to the engine and watch")] = None,
     detach: Annotated[bool, typer.Option("--detach", help="slurm, ray: return once the tasks are submitted")] = False,
+    table: Annotated[Optional[str], typer.Option("--table", help="claim only the runs of this table of the sweep")] = None,
 ) -> None:
     """Claim the sweep's pending runs and train them on this machine's slots. Start any number
     of agents on any number of machines at any time: each run is trained once."""
-    from sweep.execution.agent import AgentOptions, lines_wanted, planned_from_database, progress_wanted
+    from sweep.execution.agent import (AgentOptions, lines_wanted, only_table, planned_from_database,
+                                       planned_from_specs, progress_wanted)
 
     try:
         _check_launch(launch)
@@ -189,6 +191,8 @@ def agent(
 
             # A search's trials on an engine: the task's agent prunes its run as its trial.
             executor, planned = planned_from_database(database, sweep, worker_args=registered_trial_args)
+        # Only that table's runs are claimed (the grid is registered whole all the same).
+        only_table(planned_from_specs(runs) if spec is not None else planned, table, spec.name if spec else sweep)
         backend = _backend(backend, spec.executor if spec is not None else executor, detach)
     except InputError as exc:
         raise fail(str(exc)) from None
@@ -197,10 +201,10 @@ def agent(
                            progress_lines=lines_wanted(quiet, json_out), launch=launch)
     if spec is not None:
         _act(database, spec.name, spec.executor, runs, options, quiet=quiet, json_out=json_out, register=spec,
-             agent=True, backend=backend, detach=detach)
+             agent=True, backend=backend, detach=detach, table=table)
     else:
         _act(database, sweep, executor, planned, options, quiet=quiet, json_out=json_out, agent=True,
-             backend=backend, detach=detach)
+             backend=backend, detach=detach, table=table)
 
 
 def _check_launch(launch: str) -> None:
@@ -224,12 +228,12 @@ def _backend(cli_value: str | None, executor: Any, detach: bool) -> str:
 
 def _act(database: Any, name: str, executor: Any, runs: list, options: Any, *, quiet: bool, json_out: bool,
          register: Any = None, agent: bool = False, backend: str = "local", detach: bool = False,
-         cancel_removed: bool = False) -> None:
-    """Register the grid (when given), then train the sweep's runs as an agent, or have the
-    engine's agent tasks train them; exits."""
+         cancel_removed: bool = False, table: str | None = None) -> None:
+    """Register the grid (when given), then train the sweep's runs (those of `table` alone,
+    when given) as an agent, or have the engine's agent tasks train them; exits."""
     import socket
 
-    from sweep.execution.agent import planned_from_specs, settings_for
+    from sweep.execution.agent import only_table, planned_from_specs, settings_for
     from sweep.execution.scheduler import PlannedRun, SweepScheduler
     from sweep.live import make_reporter
 
@@ -244,7 +248,7 @@ def _act(database: Any, name: str, executor: Any, runs: list, options: Any, *, q
         raise fail("interrupted before any run started", code=130) from None
     _report_removed(database, name, removed, cancel=cancel_removed,
                     console=_err_console() if json_out else Console(highlight=False))
-    planned = runs if runs and isinstance(runs[0], PlannedRun) else planned_from_specs(runs)
+    planned = only_table(runs if runs and isinstance(runs[0], PlannedRun) else planned_from_specs(runs), table, name)
     settings = settings_for(executor, options)
     # Human output goes to stderr under --json so that stdout holds the JSON alone.
     console = Console(stderr=json_out, highlight=False)

@@ -13,7 +13,8 @@ server fixture is there. Each engine task is an agent for one run. What each tes
 - Ray: the Ray worker process of a run killed with SIGKILL: the run is re-queued and resumed;
 - Ray: Ctrl-C cancels the tasks, no run is left running, no agent is left alive;
 - Ray: `sweep search --backend ray` trains each trial's run as a task, tells every trial, and
-  the task's worker reports its validations to its trial (pruning works there).
+  the task's worker reports its validations to its trial (pruning works there); `--confirm`
+  trains the confirmation's runs as tasks that claim nothing else.
 """
 
 from __future__ import annotations
@@ -320,7 +321,8 @@ def test_ray_search_trains_each_trial_as_a_task_and_tells_it(ray_cli, ray_head, 
                       search={"targets": ["scene_graph"], "lambda_sg": {"low": 0.01, "high": 1.0, "log": True},
                               "objective": "l2", "pruner": "median", "n_trials": 3, "n_parallel": 2,
                               "seeds": [23], "warm_start": False})
-    done = ray_cli.run("search", str(grid), "--backend", "ray", "--json")  # --backend wins over the grid's local
+    # --backend wins over the grid's local; --confirm 1: the best setting and the baseline on seed 24.
+    done = ray_cli.run("search", str(grid), "--backend", "ray", "--confirm", "1", "--json")
     assert done.returncode == 0, done.stdout + done.stderr
     assert "Traceback" not in done.stderr
     assert "Ray task(s)" in done.stderr
@@ -330,6 +332,18 @@ def test_ray_search_trains_each_trial_as_a_task_and_tells_it(ray_cli, ray_head, 
     assert len(runs) == 3 and {r["status"] for r in runs.values()} == {"completed"}
     assert [r["attempts"] for r in runs.values()] == [1, 1, 1]
     assert len(list((ray_cli.results / "ray" / "ray-search-search").glob("task-*.log"))) == 3
+    # The confirmation's tasks claimed its table's runs alone: the grid's own run (table "one",
+    # never trained) is still pending.
+    from sweep.db import ResultsDB
+
+    db = ResultsDB(ray_cli.db_url, migrate=False)
+    try:
+        members = db.memberships("ray-search")
+    finally:
+        db.close()
+    by_table = {t: sorted(g["status"]) for t, g in members.groupby("table_name")}
+    assert by_table == {"one": ["pending"], "search_confirm": ["completed", "completed"]}, by_table
+    assert outcome["confirm"]["counts"] == {"completed": 2}
     import optuna
 
     study = optuna.load_study(study_name="ray-search-search", storage=ray_cli.db_url)

@@ -300,3 +300,29 @@ def test_an_engine_tasks_agent_prunes_a_search_run_as_its_trial():
     assert registered_trial_args({**study, "search": {"pruner": "none"}}, {"trials": 7}) == ()
     assert registered_trial_args({"name": "grid", "tables": []}, {"t": 0}) == ()
     assert registered_trial_args(study, {"search_confirm": 1}) == ()
+
+
+def test_an_agent_told_a_table_claims_only_its_runs_and_a_wrong_table_is_named(tmp_path):
+    from typer.testing import CliRunner
+
+    from sweep.cli import app
+    from sweep.execution.agent import only_table
+    from sweep.execution.remote import agent_commands
+
+    planned = [PlannedRun(id="a", config={}, seed=0, labels=("t: LAW", "u: LAW")),
+               PlannedRun(id="b", config={}, seed=0, labels=("t: SG",))]
+    assert [r.id for r in only_table(planned, "u", "s")] == ["a"]
+    assert only_table(planned, None, "s") == planned
+    with pytest.raises(InputError, match="sweep 's' has no table 'v' \\(its tables: t, u\\)"):
+        only_table(planned, "v", "s")
+    (command,) = agent_commands("cluster", tmp_path, table="search_confirm")(["any"])
+    assert command.argv[command.argv.index("--table") + 1] == "search_confirm"
+    spec = load_grid_text(GRID)
+    url = f"sqlite:///{tmp_path / 'results.db'}"
+    database = ResultsDB(url)
+    database.register_sweep(spec, expand(spec))
+    database.close()
+    res = CliRunner().invoke(app, ["agent", "--sweep", "cluster", "--db", url, "--results-dir", str(tmp_path),
+                                   "--table", "nope"])
+    assert res.exit_code == 2
+    assert "sweep 'cluster' has no table 'nope' (its tables: t)" in res.output

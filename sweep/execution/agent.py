@@ -69,6 +69,19 @@ def planned_from_database(db: "ResultsDB", sweep: str, *,
     return executor, runs
 
 
+def only_table(planned: Sequence[PlannedRun], table: str | None, sweep: str) -> list[PlannedRun]:
+    """The runs of `planned` that serve a row of table `table` (all of them for None); an
+    InputError naming the sweep's tables when none does."""
+    if table is None:
+        return list(planned)
+    prefix = f"{table}: "
+    out = [r for r in planned if any(label.startswith(prefix) for label in r.labels)]
+    if not out:
+        tables = sorted({label.split(": ", 1)[0] for r in planned for label in r.labels})
+        raise InputError(f"--table: sweep {sweep!r} has no table {table!r} (its tables: {', '.join(tables) or 'none'})")
+    return out
+
+
 def settings_for(executor: "ExecutorSettings", options: AgentOptions) -> SweepSettings:
     """The scheduler's settings: the grid's executor block, under the command line's options."""
     return SweepSettings(

@@ -233,13 +233,14 @@ def make_engine(backend: str, executor: Any, *, sweep: str, results_dir: Path, e
     raise ValueError(f"no engine for backend {backend!r}")
 
 
-def agent_commands(sweep: str, results_dir: Path, *, log_dir: Path | None = None
+def agent_commands(sweep: str, results_dir: Path, *, log_dir: Path | None = None, table: str | None = None
                    ) -> Callable[[list[str]], list[TaskCommand]]:
     """One task command per run: an agent that claims one of the sweep's claimable runs (any of
     them: the tasks are interchangeable, so a requeued or retried task simply claims what is
     left), trains it on the task's resources and leaves. The agent reads the sweep from the
     database (the URL comes from the task's environment, SGSWEEP_DB); its worker logs to the
-    run's worker.log, the agent itself to `log_dir`/task-<i>.log or the engine's own log."""
+    run's worker.log, the agent itself to `log_dir`/task-<i>.log or the engine's own log. With
+    `table`, a task claims only that table's runs (a search's confirmation, in the grid's sweep)."""
 
     submitted = 0  # tasks so far: each task's log gets a name of its own
 
@@ -250,7 +251,8 @@ def agent_commands(sweep: str, results_dir: Path, *, log_dir: Path | None = None
         # --backend local: the task trains here; the sweep's registered executor.backend
         # (slurm, ray) would have it submit tasks of its own.
         argv = (sys.executable, "-m", CLI_MODULE, "agent", "--sweep", sweep, "--results-dir", str(results_dir),
-                "--backend", "local", "--max-runs", "1", "--idle-exit", "0", "--jobs", "1", "--launch", "exec")
+                "--backend", "local", "--max-runs", "1", "--idle-exit", "0", "--jobs", "1", "--launch", "exec",
+                *(("--table", table) if table is not None else ()))
         first, submitted = submitted, submitted + len(run_ids)
         return [TaskCommand(argv=argv, log_path=str(log_dir / f"task-{first + i}.log") if log_dir else None)
                 for i in range(len(run_ids))]
@@ -272,11 +274,11 @@ def run_on_engine(database: Any, sweep: str, executor: Any, planned: Sequence[Pl
                   retry_diverged: bool = False, progress: bool = False,
                   task_commands: Callable[[list[str]], list[TaskCommand]] | None = None,
                   refill: Callable[[], Sequence[PlannedRun]] | None = None,
-                  prepare_configs: Sequence[dict] = ()) -> SweepOutcome:
+                  prepare_configs: Sequence[dict] = (), table: str | None = None) -> SweepOutcome:
     """`--backend slurm|ray`: prepare here, submit an agent task per claimable run, watch (or
     detach). `executor` is the sweep's ExecutorSettings; `refill` as for drive();
     `prepare_configs` are prepared with the claimable runs' shared data (a search's every
-    target, for the trials still to come)."""
+    target, for the trials still to come); `table`: the tasks claim that table's runs alone."""
     order = [r.id for r in planned]
     retry_from = [st for st, on in (("failed", retry_failed), ("diverged", retry_diverged)) if on]
     if retry_from:
@@ -300,7 +302,7 @@ def run_on_engine(database: Any, sweep: str, executor: Any, planned: Sequence[Pl
                 outcome.statuses = {rid: rows[rid].status for rid in order if rid in rows}
                 return outcome
         log_dir = None if backend == "slurm" else results_dir / backend / sweep  # submitit keeps its own
-        commands = task_commands or agent_commands(sweep, results_dir, log_dir=log_dir)
+        commands = task_commands or agent_commands(sweep, results_dir, log_dir=log_dir, table=table)
         settings = DriverSettings(stale_after_s=executor.stale_after_s, max_attempts=executor.max_attempts,
                                   detach=detach)
         return drive(database, sweep, planned, engine, reporter, settings, commands, refill=refill)

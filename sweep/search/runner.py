@@ -279,10 +279,12 @@ class Search:
             outcome.adopted.append(t.number)
         return out
 
-    def _schedule(self, sweep: str, planned: Sequence[PlannedRun], **options: Any) -> SweepOutcome:
+    def _schedule(self, sweep: str, planned: Sequence[PlannedRun], *, table: str | None = None,
+                  **options: Any) -> SweepOutcome:
+        """Train `planned` (runs of `sweep`; on an engine, `table` names the table they are)."""
         if self.backend != "local":
             return self._submit(sweep, planned, refill=options.get("refill"),
-                                prepare_configs=options.get("prepare_configs", ()))
+                                prepare_configs=options.get("prepare_configs", ()), table=table)
         # A pruned run's worker reports to its trial through Optuna: imported once, in the fork server.
         preload = ("optuna", "sweep.search.pruning") if self._prune else ()
         sched = SweepScheduler(self.db, sweep, planned, self.settings, self.reporter(), gpus=self.gpus,
@@ -291,16 +293,18 @@ class Search:
         return sched.run()
 
     def _submit(self, sweep: str, planned: Sequence[PlannedRun], *,
-                refill: Callable[[], list[PlannedRun]] | None, prepare_configs: Sequence[dict]) -> SweepOutcome:
+                refill: Callable[[], list[PlannedRun]] | None, prepare_configs: Sequence[dict],
+                table: str | None) -> SweepOutcome:
         """The runs on the engine: an agent task per claimable run of `sweep` (the study's or, to
-        confirm, the grid's), more as `refill` asks for them. A task's agent reads its run's trial
-        from the database (trial_worker_args), so a pruned search prunes there too."""
+        confirm, the grid's table `table`), more as `refill` asks for them. A task's agent reads
+        its run's trial from the database (registered_trial_args), so a pruned search prunes
+        there too."""
         from sweep.execution.remote import run_on_engine
 
         return run_on_engine(self.db, sweep, self.spec.executor, planned, backend=self.backend,
                              db_url=self.settings.db_url, results_dir=self.settings.results_dir,
                              reporter=self.reporter(), detach=False, progress=self.settings.progress,
-                             refill=refill, prepare_configs=prepare_configs)
+                             refill=refill, prepare_configs=prepare_configs, table=table)
 
     def _planned(self, records: Sequence[TrialRecord]) -> list[PlannedRun]:
         """The unfinished runs of `records`' trials, as the scheduler takes them."""
@@ -439,8 +443,9 @@ class Search:
         all_runs = list({r.id: r for r, _ in rows}.values())
         self.note(f"confirming {len(chosen)} setting(s) with seeds {', '.join(map(str, seeds))} "
                   f"as table {CONFIRM_TABLE!r} of sweep {self.spec.name!r}")
+        # On an engine the tasks claim this table's runs alone, not the grid's other runs.
         return self._schedule(self.spec.name, [PlannedRun(id=r.id, config=r.config, seed=r.seed, labels=(labels[r.id],))
-                                               for r in all_runs])
+                                               for r in all_runs], table=CONFIRM_TABLE)
 
 
 def best_settings(study: "optuna.Study", search: SearchSpec, k: int) -> list[tuple[Setting, list[int]]]:
