@@ -121,7 +121,9 @@ def ray_head(tmp_path_factory: pytest.TempPathFactory):
                 os.environ.pop(k, None)
             else:
                 os.environ[k] = v
-        for sig, wait_s in ((signal.SIGTERM, 30), (signal.SIGKILL, 10)):
+        # A throwaway head: a few seconds for a clean exit, then its whole group is killed (Ray
+        # was seen to take over 30 s to stop on SIGTERM here).
+        for sig, wait_s in ((signal.SIGTERM, 5), (signal.SIGKILL, 10)):
             try:
                 os.killpg(proc.pid, sig)
             except ProcessLookupError:

@@ -6,6 +6,8 @@
 - `postgresql_url` (session): the URL of that server's own database.
 - `postgresql_db`: the URL of a fresh, empty database on it, one per test.
 - `db_url`: a fresh results database URL, once on SQLite and once on PostgreSQL.
+- `slurm_cluster`, `ray_head` (session, tests/cluster_engines.py): a single-node SLURM
+  cluster and a Ray head on this machine.
 """
 
 from __future__ import annotations
@@ -17,6 +19,10 @@ from pathlib import Path
 import pytest
 
 from pg_server import PostgresServer, ServerUnavailable, start_server
+
+# The engines' session fixtures, defined once here: imported into each test module instead,
+# each module would get a fixture of its own, and the session two clusters.
+from cluster_engines import ray_head, slurm_cluster  # noqa: F401 - fixtures
 
 BACKENDS = ("sqlite", "postgresql")
 
@@ -54,3 +60,17 @@ def db_url(request: pytest.FixtureRequest, tmp_path: Path) -> str:
     if request.param == "sqlite":
         return f"sqlite:///{tmp_path / 'results.db'}"
     return request.getfixturevalue("postgresql_server").new_database()
+
+
+# Modules that start the single-node SLURM cluster or a Ray head (tests/cluster_engines.py):
+# one test process runs them all, so that only one cluster is up at a time on the machine.
+ENGINE_MODULES = {"test_backends", "test_engines"}
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Under pytest-xdist's --dist loadgroup: each test file is one group (its module fixtures
+    are built once, in one process), and the engine files are one group together."""
+    for item in items:
+        if item.get_closest_marker("xdist_group") is None:
+            module = item.path.stem
+            item.add_marker(pytest.mark.xdist_group("engines" if module in ENGINE_MODULES else module))

@@ -30,7 +30,6 @@ from pathlib import Path
 import pytest
 import yaml
 
-from cluster_engines import ray_head, slurm_cluster  # noqa: F401 - fixtures
 
 ROOT = Path(__file__).resolve().parents[1]
 SMOKE = ROOT / "examples" / "smoke.yaml"
@@ -188,8 +187,10 @@ def test_slurm_smoke_grid_completes_each_run_claimed_once(slurm_cli, work):
     arrays = {t.split("_")[0] for t in tasks}
     assert len(arrays) == 1 and len(tasks) == 4, tasks  # one array of four tasks for the four runs
     assert "SLURM job array" in out and "4 task(s)" in out
-    for t in tasks:
-        assert "exited with status 0" in (slurm_cli.results / "slurm" / t / f"{t}_0_log.out").read_text()
+    # `sweep run` returns once every run is recorded; a task's agent may still be leaving then.
+    logs = [slurm_cli.results / "slurm" / t / f"{t}_0_log.out" for t in tasks]
+    wait_for("every task's agent to exit 0", lambda: all("exited with status 0" in p.read_text() for p in logs),
+             timeout_s=120)
     for rid in runs:
         assert "completed 2 epoch(s)" in slurm_cli.log(rid)
         assert f"running in SLURM job {next(iter(arrays))}_" in slurm_cli.log(rid)
@@ -238,11 +239,12 @@ def test_slurm_cancel_stops_the_rest_and_a_rerun_finishes_them(slurm_cli, work):
 
     two = {"one": {"include": [{"label": "LAW", "target": "none"},
                                {"label": "SG", "target": "scene_graph", "lambda_sg": 0.1}]}}
-    grid = smoke_grid(work, "slurm-cancel", backend="slurm", seed=12, epochs=5, slurm=SLURM_TASK, tables=two)
+    # Epochs of under a second each: 30 of them outlast `sweep cancel`'s start on a loaded machine.
+    grid = smoke_grid(work, "slurm-cancel", backend="slurm", seed=12, epochs=30, slurm=SLURM_TASK, tables=two)
     detached = slurm_cli.run("run", str(grid), "--detach")
     assert detached.returncode == 0, detached.stdout + detached.stderr
     assert "submitted" in detached.stdout
-    rid, _ = wait_for("a run mid-way", lambda: mid_run(slurm_cli, "slurm-cancel"))
+    rid, _ = wait_for("a run mid-way", lambda: mid_run(slurm_cli, "slurm-cancel", epoch=None))
     cancelled = slurm_cli.run("cancel", "--sweep", "slurm-cancel", timeout=300)
     assert cancelled.returncode == 0, cancelled.stdout + cancelled.stderr
     assert "scancel" in cancelled.stdout

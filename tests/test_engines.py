@@ -8,7 +8,6 @@ import subprocess
 
 import pytest
 
-from cluster_engines import ray_head, slurm_cluster  # noqa: F401 - fixtures
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(600)]
 

@@ -81,7 +81,9 @@ def test_one_run_and_three_agents_train_every_run_once(postgresql_db: str, tmp_p
             assert time.monotonic() < deadline, "the sweep did not finish in time"
             ps = subprocess.run(["ps", "-eww", "-o", "args="], capture_output=True, text=True, timeout=60).stdout
             assert password not in ps
-            exec_workers = max(exec_workers, ps.count("sweep.execution.worker run"))
+            # This test's workers (other test processes may run workers of their own).
+            exec_workers = max(exec_workers, sum(1 for line in ps.splitlines()
+                                                 if "sweep.execution.worker run" in line and str(tmp_path) in line))
             time.sleep(0.3)
     finally:
         for p in procs:

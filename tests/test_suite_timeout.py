@@ -22,7 +22,7 @@ def test_a_hung_test_fails_alone_and_the_next_one_runs(tmp_path: Path):
         "def test_after():\n    assert True\n")
     # The project's configuration, with its timeout shortened for this check.
     p = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-c",
-                        str(ROOT / "pyproject.toml"), "--rootdir", str(tmp_path), "-o", "timeout=3",
+                        str(ROOT / "pyproject.toml"), "--rootdir", str(tmp_path), "-o", "timeout=3", "-o", "addopts=",
                         str(tmp_path / "test_hang.py")],
                        capture_output=True, text=True, timeout=300, cwd=tmp_path)
     assert p.returncode == 1, p.stdout + p.stderr
