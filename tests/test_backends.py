@@ -9,6 +9,8 @@ server fixture is there. Each engine task is an agent for one run. What each tes
 - SLURM: a task sent USR2 (its time-limit / preemption signal) mid-run is requeued, and the
   run resumes from its checkpoint without counting an attempt;
 - SLURM: `sweep cancel` stops the running runs and the pending tasks; a rerun finishes them;
+- SLURM: `sweep search` (the grid's backend) asks each trial as the last one's run ends and
+  sends its run as a job array of its own;
 - Ray: the smoke grid completes, each run claimed once;
 - Ray: the Ray worker process of a run killed with SIGKILL: the run is re-queued and resumed;
 - Ray: Ctrl-C cancels the tasks, no run is left running, no agent is left alive;
@@ -257,6 +259,30 @@ def test_slurm_cancel_stops_the_rest_and_a_rerun_finishes_them(slurm_cli, work):
     runs = slurm_cli.runs("slurm-cancel")
     assert {r["status"] for r in runs.values()} == {"completed"}
     assert "resumed from the checkpoint of epoch" in slurm_cli.log(rid)
+
+
+def test_slurm_search_asks_the_next_trial_as_its_runs_end_each_in_an_array(slurm_cli, work):
+    """One trial at a time: the second trial is asked once the first one's run has ended, and
+    its run goes to SLURM as an array of its own; each task's worker reports to its trial."""
+    grid = smoke_grid(work, "slurm-search", backend="slurm", seed=13, slurm=SLURM_TASK,
+                      tables={"one": {"include": [{"label": "LAW", "target": "none"}]}},
+                      search={"targets": ["caption"], "lambda_sg": {"low": 0.01, "high": 1.0, "log": True},
+                              "objective": "l2", "pruner": "median", "n_trials": 2, "n_parallel": 1,
+                              "seeds": [13], "warm_start": False})
+    done = slurm_cli.run("search", str(grid), "--json")  # executor.backend: slurm
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert "Traceback" not in done.stderr
+    assert done.stderr.count("submitted SLURM job array") == 2, done.stderr  # one per trial
+    assert [t["state"] for t in json.loads(done.stdout)["trials"]] == ["COMPLETE"] * 2
+    runs = slurm_cli.runs("slurm-search-search")
+    assert len(runs) == 2 and {r["status"] for r in runs.values()} == {"completed"}
+    assert [r["attempts"] for r in runs.values()] == [1, 1]
+    for rid in runs:
+        assert "running in SLURM job" in slurm_cli.log(rid)
+    import optuna
+
+    study = optuna.load_study(study_name="slurm-search-search", storage=slurm_cli.db_url)
+    assert [sorted(t.intermediate_values) for t in study.trials] == [[1, 2]] * 2
 
 
 # ----------------------------------------------------------------------------- Ray
