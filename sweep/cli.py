@@ -176,8 +176,7 @@ def agent(
 ) -> None:
     """Claim the sweep's pending runs and train them on this machine's slots. Start any number
     of agents on any number of machines at any time: each run is trained once."""
-    from sweep.execution.agent import (AgentOptions, lines_wanted, only_table, planned_from_database,
-                                       planned_from_specs, progress_wanted)
+    from sweep.execution.agent import AgentOptions, lines_wanted, planned_from_database, progress_wanted
 
     try:
         _check_launch(launch)
@@ -191,8 +190,6 @@ def agent(
 
             # A search's trials on an engine: the task's agent prunes its run as its trial.
             executor, planned = planned_from_database(database, sweep, worker_args=registered_trial_args)
-        # Only that table's runs are claimed (the grid is registered whole all the same).
-        only_table(planned_from_specs(runs) if spec is not None else planned, table, spec.name if spec else sweep)
         backend = _backend(backend, spec.executor if spec is not None else executor, detach)
     except InputError as exc:
         raise fail(str(exc)) from None
@@ -237,6 +234,10 @@ def _act(database: Any, name: str, executor: Any, runs: list, options: Any, *, q
     from sweep.execution.scheduler import PlannedRun, SweepScheduler
     from sweep.live import make_reporter
 
+    try:  # before registering: a wrong --table changes nothing
+        planned = only_table(runs if runs and isinstance(runs[0], PlannedRun) else planned_from_specs(runs), table, name)
+    except InputError as exc:
+        raise fail(str(exc)) from None
     removed: dict[str, Any] = {}
     try:
         if register is not None:
@@ -248,7 +249,6 @@ def _act(database: Any, name: str, executor: Any, runs: list, options: Any, *, q
         raise fail("interrupted before any run started", code=130) from None
     _report_removed(database, name, removed, cancel=cancel_removed,
                     console=_err_console() if json_out else Console(highlight=False))
-    planned = only_table(runs if runs and isinstance(runs[0], PlannedRun) else planned_from_specs(runs), table, name)
     settings = settings_for(executor, options)
     # Human output goes to stderr under --json so that stdout holds the JSON alone.
     console = Console(stderr=json_out, highlight=False)
@@ -576,7 +576,7 @@ def search(
         outcome = job.run(confirm=confirm)
     except InputError as exc:
         raise fail(str(exc)) from None
-    except RuntimeError as exc:  # the engine refused the submission (sbatch's or Ray's reason)
+    except RuntimeError as exc:  # the shared preparation failed, or the engine refused a submission
         raise fail(str(exc), code=1) from None
     except KeyboardInterrupt:  # outside the watch (which stops the trials' runs): nothing is lost
         raise fail("interrupted: `sweep search` again continues", code=130) from None

@@ -326,3 +326,11 @@ def test_an_agent_told_a_table_claims_only_its_runs_and_a_wrong_table_is_named(t
                                    "--table", "nope"])
     assert res.exit_code == 2
     assert "sweep 'cluster' has no table 'nope' (its tables: t)" in res.output
+    # With a grid file the table is checked before the grid is registered.
+    grid = tmp_path / "other.yaml"
+    grid.write_text(GRID.replace("name: cluster", "name: other"))
+    res = CliRunner().invoke(app, ["agent", str(grid), "--db", url, "--results-dir", str(tmp_path), "--table", "nope"])
+    assert res.exit_code == 2 and "sweep 'other' has no table 'nope' (its tables: t)" in res.output
+    database = ResultsDB(url)
+    assert "other" not in set(database.sweeps()["name"])
+    database.close()

@@ -139,9 +139,9 @@ def drive(db: Any, sweep: str, runs: Sequence[PlannedRun], engine: Engine, repor
                     elif seen.get(rid, ("",))[0] == "running":
                         reporter.exited(by_id[rid], row, 0, False)
                     seen[rid] = now
-            if refill is not None and any(rows[rid].status in FINISHED for rid in order
-                                          if rid in rows and rid not in settled):
-                settled.update(rid for rid in order if rid in rows and rows[rid].status in FINISHED)
+            ended = {rid for rid in order if rid in rows and rows[rid].status in FINISHED}
+            if refill is not None and ended - settled:
+                settled |= ended
                 more = [r for r in refill() if r.id not in by_id]
                 if more:
                     by_id.update((r.id, r) for r in more)
