@@ -1,25 +1,31 @@
 """Throughput of the default text encoder (all-MiniLM-L6-v2) on scene-graph texts, on this CPU.
 
     python benchmarks/bench_text.py [--texts 256] [--threads 1 2] [--processes N] [--batch-size 32]
-        [--min-tokens 60] [--max-tokens 200] [--frames 4000] [--no-int8] [--study grid.yaml]
+        [--min-tokens 60] [--max-tokens 200] [--frames 4000] [--no-int8] [--no-bf16]
+        [--study grid.yaml [--no-study-before]]
 
 Builds random traffic scenes (3..14 actors), serialises them with the project's scene-graph
 serialisers (structured statements and captions), keeps texts of --min-tokens..--max-tokens
-word pieces, and times `TextEncoder.encode` three ways, side by side:
+word pieces, and times `TextEncoder.encode` side by side:
 
-- one process at each of --threads threads (the preparation's path before it used processes);
-- --processes processes of one thread each (default: one per core the preparation may use,
-  model.text.parallel.allowed_cores), as the preparation embeds now; its rate is given with
+- float32 as the preparation runs it (the linear layers on oneDNN with bias and GELU fused,
+  model/text/fused_linear.py, where this torch has the op on this CPU) in one process at each
+  of --threads threads, and on torch's BLAS (MKL), the path before, on one thread;
+- both in --processes processes of one thread each (default: one per core the preparation may
+  use, model.text.parallel.allowed_cores), as the preparation embeds; the rate is given with
   and without the processes' start-up (imports and model loading, paid once per target);
 - the int8 encoder (`text.encoder: minilm-int8`, ONNX Runtime) in one process of one thread
   and in --processes processes, where onnxruntime is installed, with its cosine to float32;
 - `text.dtype: bfloat16` the same two ways, where the CPU has avx512_bf16 or amx_bf16.
 
-Each rate is set against matmul peaks measured in this process right before: the fp32 matmul
-peak of the same thread count ("own"), and the sum of every core's one-thread peak (the
-one-thread peak x --processes), the ceiling for a matmul-bound job on all of them. The FLOPs
-are counted once with torch.utils.flop_counter over the same texts and batches (padding
-included); the int8 path's rate is in those float32-equivalent FLOPs. Timings on a shared
+Each rate is set against float32 matmul peaks measured in this process right before: the
+better of torch.mm (torch's BLAS) and oneDNN's product at the same thread count ("own"), and
+the sum of every core's one-thread peak (the one-thread peak x --processes), the ceiling for a
+matmul-bound job on all of them; the share of the summed BLAS peak is printed beside it, since
+on a CPU where MKL does not reach the CPU's rate (AMD with AVX-512) the two differ twofold. The
+FLOPs are counted once with torch.utils.flop_counter over the same texts and batches (padding
+included) on the BLAS path, whose products it sees; the int8 path's rate is in those
+float32-equivalent FLOPs. Timings on a shared
 machine are noisy: the load average is printed with them, and so is each path's rate per
 CPU-second it was given (this process's CPU time, or its embedding processes' less their
 start-up, measured on a separate start), which the load does not scale down: where the
@@ -27,12 +33,14 @@ scheduler shares the CPU between sessions (Linux's autogroup), a session of seve
 processes gets no more of a busy machine than a session of one.
 
 --study GRID additionally times the whole shared preparation of a grid (synthetic world,
-cache, texts, every target's embeddings) in a fresh temporary results folder, stage by stage.
+cache, texts, every target's embeddings) in a fresh temporary results folder, stage by stage,
+then again with float32 on torch's BLAS (--no-study-before leaves that out).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import multiprocessing
 import os
@@ -47,7 +55,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from torch.utils.flop_counter import FlopCounterMode
-from machine_info import cpu_model, matmul_gflops
+from machine_info import cpu_model, matmul_gflops, matmul_peaks
 
 from model.config import SceneGraphConfig, TextConfig
 from model.data.records import Box
@@ -126,20 +134,20 @@ def children_cpu_s() -> float:
     return usage.ru_utime + usage.ru_stime
 
 
-def _one_thread_matmul(start) -> float:
+def _one_thread_matmul(start, library: str) -> float:
     torch.set_num_threads(1)
     start.wait()
-    return matmul_gflops(repeats=20)
+    return matmul_gflops(repeats=20, library=library)
 
 
-def concurrent_peak(processes: int) -> float:
+def concurrent_peak(processes: int, library: str) -> float:
     """The summed fp32 matmul rate of `processes` one-thread processes running at once: what the
     cores deliver together, which is less than the sum of their peaks alone where they share a
     physical core, its caches or the memory bandwidth (a VM's vCPUs may)."""
     ctx = multiprocessing.get_context("spawn")
     with ctx.Manager() as manager, ProcessPoolExecutor(processes, mp_context=ctx) as pool:
         start = manager.Barrier(processes)
-        return sum(pool.map(_one_thread_matmul, [start] * processes))
+        return sum(pool.map(_one_thread_matmul, [start] * processes, [library] * processes))
 
 
 def timed_encode(encoder, texts: list[str], processes: int) -> tuple[float, float, float]:
@@ -173,6 +181,9 @@ def main() -> int:
     parser.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=None,
                         help="time text.dtype bfloat16 too (default: where the CPU has avx512_bf16 or amx_bf16)")
     parser.add_argument("--study", type=Path, default=None, help="also time the whole preparation of this grid")
+    parser.add_argument("--study-before", action=argparse.BooleanOptionalAction, default=True,
+                        help="time --study's preparation a second time with float32 on torch's BLAS, as before "
+                             "the fused oneDNN layers (where those are used)")
     args = parser.parse_args()
     processes = args.processes or allowed_cores()
 
@@ -194,16 +205,24 @@ def main() -> int:
     padded = sum(max(b) * len(b) for b in batches)
     default_threads = torch.get_num_threads()
     torch.set_num_threads(1)
+    # FLOPs are counted on the BLAS path: FlopCounterMode sees aten's products, not oneDNN's op,
+    # and the two compute the same products.
+    plain = load_encoder(TextConfig(batch_size=args.batch_size), device="cpu")
+    plain.fused_linears = False
     with FlopCounterMode(display=False) as counter:
-        reference = encoder.encode(timed, processes=1)
+        reference = plain.encode(timed, processes=1)
     gflop = counter.get_total_flops() / 1e9
     print(f"FLOPs: {gflop:.1f} GFLOP for the {len(timed)} texts ({gflop / len(timed):.2f} per text); "
           f"padded tokens {100 * (1 - cut.sum() / padded):.1f} % of the batches' tokens")
-    one_thread_peak = matmul_gflops()
-    summed = one_thread_peak * processes
-    together = concurrent_peak(processes)
-    print(f"peaks: one thread {one_thread_peak:.1f} GFLOP/s; {processes} cores' one-thread peaks summed "
-          f"{summed:.1f} GFLOP/s; {processes} one-thread processes at once {together:.1f} GFLOP/s together")
+    peaks = matmul_peaks()
+    one_thread_peak = peaks["best"]
+    summed, summed_blas = one_thread_peak * processes, peaks["blas"] * processes
+    library = "onednn" if peaks.get("onednn", 0.0) >= peaks["blas"] else "blas"
+    together = concurrent_peak(processes, library)
+    print(f"peaks: one thread {one_thread_peak:.1f} GFLOP/s (torch.mm, torch's BLAS: {peaks['blas']:.1f}; "
+          f"oneDNN: {peaks.get('onednn', float('nan')):.1f}); {processes} cores' one-thread peaks summed "
+          f"{summed:.1f} GFLOP/s (BLAS {summed_blas:.1f}); {processes} one-thread processes at once "
+          f"{together:.1f} GFLOP/s together")
     study_texts = 2 * args.frames
 
     def line(label: str, dt: float, n: int, own_peak: float | None, cpu_s: float | None = None, extra: str = "") -> None:
@@ -214,22 +233,37 @@ def main() -> int:
         per_cpu = f"{gflop * n / len(timed) / cpu_s:5.1f} GFLOP/CPU-s" if cpu_s and cpu_s > 0 else " " * 17
         if " processes x " in label:
             extra = f"  {100 * flops / together:3.0f} % of the processes' peak at once{extra}"
-        print(f"{label:<36} {rate:6.1f} texts/s  {flops:6.1f} GFLOP/s  {own}  {100 * flops / summed:3.0f} % of summed  "
-              f"{per_cpu}  load {os.getloadavg()[0]:4.1f}  -> {study_texts} texts: {study_texts / rate / 60:5.1f} min{extra}")
+        print(f"{label:<58} {rate:6.1f} texts/s  {flops:6.1f} GFLOP/s  {own}  {100 * flops / summed:3.0f} % of summed  "
+              f"({100 * flops / summed_blas:3.0f} % of BLAS summed)  {per_cpu}  load {os.getloadavg()[0]:4.1f}  "
+              f"-> {study_texts} texts: {study_texts / rate / 60:5.1f} min{extra}")
 
-    print(f"{'path':<36} {'rate':>13}  {'FLOP rate':>14}  {'':26}  {'':13}  {'':17}  {'':9}  "
+    print(f"{'path':<58} {'rate':>13}  {'FLOP rate':>14}  {'':26}  {'':13}  {'':23}  {'':17}  {'':9}  "
           f"study of {args.frames} frames x 2 targets")
+    fused = encoder.fused_linears
+    label = "oneDNN fused" if fused else "BLAS, no fused op here"
     for threads in args.threads:
         torch.set_num_threads(threads)
         encoder.encode(warmup, processes=1)
-        peak = matmul_gflops()
+        peak = matmul_peaks()["best"]
         t, c = time.perf_counter(), time.process_time()
-        encoder.encode(timed, processes=1)
-        line(f"1 process x {threads} thread(s) (before)", time.perf_counter() - t, len(timed), peak, time.process_time() - c)
+        vectors = encoder.encode(timed, processes=1)
+        cos = (vectors * reference).sum(1)
+        line(f"fp32 {label}: 1 process x {threads} thread(s)", time.perf_counter() - t, len(timed), peak,
+             time.process_time() - c, f"  cosine to BLAS min {cos.min():.7f}" if fused else "")
+    torch.set_num_threads(1)
+    plain.encode(warmup, processes=1)
+    t, c = time.perf_counter(), time.process_time()
+    plain.encode(timed, processes=1)
+    line("fp32 BLAS (before): 1 process x 1 thread", time.perf_counter() - t, len(timed), one_thread_peak,
+         time.process_time() - c)
     torch.set_num_threads(default_threads)
     total, steady, cpu_s = timed_encode(encoder, timed, processes)
-    line(f"{processes} processes x 1 thread (now)", total, len(timed), None, cpu_s, "  (start-up included)")
-    line(f"{processes} processes x 1 thread, steady", steady, len(timed) - args.batch_size, None)
+    line(f"fp32 {label} (now): {processes} processes x 1 thread", total, len(timed), None, cpu_s, "  (start-up included)")
+    line(f"fp32 {label} (now): {processes} processes x 1 thread, steady", steady, len(timed) - args.batch_size, None)
+    if fused:
+        total, steady, cpu_s = timed_encode(plain, timed, processes)
+        line(f"fp32 BLAS (before): {processes} processes x 1 thread", total, len(timed), None, cpu_s, "  (start-up included)")
+        line(f"fp32 BLAS (before): {processes} processes x 1 thread, steady", steady, len(timed) - args.batch_size, None)
 
     want_int8 = args.int8 if args.int8 is not None else all(
         __import__("importlib").util.find_spec(m) is not None for m in ("onnxruntime", "onnx"))
@@ -265,11 +299,16 @@ def main() -> int:
 
     if args.study is not None:
         time_study(args.study)
+        if fused and args.study_before:
+            time_study(args.study, blas=True)
     return 0
 
 
-def time_study(grid: Path) -> None:
-    """The whole shared preparation of `grid`, as `sweep run` makes it, in a fresh folder."""
+def time_study(grid: Path, *, blas: bool = False) -> None:
+    """The whole shared preparation of `grid`, as `sweep run` makes it, in a fresh folder.
+    blas: MiniLM's float32 layers on torch's BLAS instead of oneDNN (the path before them)."""
+    from unittest import mock
+
     from model.config import RunConfig
     from model.prepare import prepare, preparation_key
     from sweep.grid.expand import expand
@@ -293,8 +332,12 @@ def time_study(grid: Path) -> None:
             if stage == "embeddings" and done == total:
                 embedding_rounds += 1
 
-    print(f"study {grid}: {len(groups)} preparation(s); load avg {os.getloadavg()[0]:.1f}")
-    with tempfile.TemporaryDirectory(prefix="bench-text-study-") as tmp:
+    print(f"study {grid}{' (float32 on BLAS, before)' if blas else ''}: {len(groups)} preparation(s); "
+          f"load avg {os.getloadavg()[0]:.1f}")
+    # The encoder decides on its layers when this process loads it (for the token counts),
+    # before any embedding process starts, and hands the decision to them.
+    unfused = mock.patch("model.text.fused_linear.available", return_value=False) if blas else contextlib.nullcontext()
+    with tempfile.TemporaryDirectory(prefix="bench-text-study-") as tmp, unfused:
         t = time.perf_counter()
         for cfg, targets in groups.values():
             prepare(cfg, Path(tmp), progress=False, targets=sorted(targets), on_progress=on_progress)

@@ -178,6 +178,11 @@ class MiniLMEncoder(TextEncoder):
         )
         # 90 MB of weights: a copy per core is cheap, and one thread per copy is fastest.
         self.parallel = device == "cpu"
+        # float32 on an x86 CPU: the linear layers through oneDNN with bias and GELU fused
+        # (model/text/fused_linear.py); the vectors differ from MKL's by summation order only,
+        # so the key stays. Reduced precision already runs on oneDNN, unfused. None: decided
+        # when the model loads, since asking imports torch.
+        self.fused_linears: bool | None = None if device == "cpu" and self.dtype == "float32" else False
         self._model: Any = None
 
     @property
@@ -199,6 +204,14 @@ class MiniLMEncoder(TextEncoder):
             model.max_seq_length = self.max_tokens
             model.to(getattr(torch, self.dtype))
             model.eval()
+            if self.fused_linears is None:
+                from model.text.fused_linear import available
+
+                self.fused_linears = available()
+            if self.fused_linears:
+                from model.text.fused_linear import fuse_bert_linears
+
+                fuse_bert_linears(model)
             self._model = model
         return self._model
 
