@@ -21,7 +21,8 @@ then for this checkout alone:
 - the scheduler's own database load per running run: statements per second issued by a
   the local driver holding --agents running runs (workers that only sleep) over --load-s s;
 - record_evaluation throughput and the DataFrame reads the report makes.
-Each backend and checkout gets a new, empty database.
+Each backend and checkout gets a new, empty database. Every new interpreter finds the checkouts'
+modules compiled (their __pycache__ folders), as an installed sgsweep has them.
 """
 
 from __future__ import annotations
@@ -80,7 +81,19 @@ tables:
 
 
 def _env(url: str, code: Path = ROOT) -> dict[str, str]:
-    return {**os.environ, "SGSWEEP_DB": url, "PYTHONPATH": str(code)}
+    # Every interpreter the bench starts finds each checkout's modules compiled, as a user's
+    # install has them (pip compiles on install; an editable install on first import), even
+    # where this environment says not to write bytecode (precompile).
+    env = {**os.environ, "SGSWEEP_DB": url, "PYTHONPATH": str(code)}
+    env.pop("PYTHONDONTWRITEBYTECODE", None)
+    return env
+
+
+def precompile(code: Path) -> None:
+    """Compile a checkout's packages into their __pycache__ folders, as a first import does
+    (its site-packages are compiled already)."""
+    subprocess.run([sys.executable, "-m", "compileall", "-q", str(code / "sweep"), str(code / "model")],
+                   env=_env("", code), check=True, capture_output=True, timeout=600)
 
 
 def cli(args: list[str], url: str, cwd: Path, code: Path = ROOT) -> tuple[float, int, int]:
@@ -356,6 +369,8 @@ def main() -> None:
           f"fp32 matmul peak {matmul_gflops():.1f} GFLOP/s ({MATMUL_N}x{MATMUL_N}, one process)")
     if len(codes) > 1:
         print(f"this: {ROOT}; other: {codes['other']}")
+    for code in codes.values():
+        precompile(code)
     with tempfile.TemporaryDirectory(prefix="bench-sweepdb-") as tmp:
         work = Path(tmp)
         grid = work / "grid.yaml"

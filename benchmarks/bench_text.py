@@ -24,9 +24,9 @@ the sum of every core's one-thread peak (the one-thread peak x --processes), the
 matmul-bound job on all of them; the share of the summed BLAS peak is printed beside it, since
 on a CPU where MKL does not reach the CPU's rate (AMD with AVX-512) the two differ twofold. The
 FLOPs are counted once with torch.utils.flop_counter over the same texts and batches (padding
-included) on the BLAS path, whose products it sees; the int8 path's rate is in those
-float32-equivalent FLOPs. Timings on a shared
-machine are noisy: the load average is printed with them, and so is each path's rate per
+included) on the BLAS path, whose products it sees, with the CPU's attention kernel added;
+the int8 path's rate is in those float32-equivalent FLOPs. Timings on a shared machine are
+noisy: the load average is printed with them, and so is each path's rate per
 CPU-second it was given (this process's CPU time, or its embedding processes' less their
 start-up, measured on a separate start), which the load does not scale down: where the
 scheduler shares the CPU between sessions (Linux's autogroup), a session of several
@@ -54,7 +54,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from torch.utils.flop_counter import FlopCounterMode
+from torch.utils.flop_counter import FlopCounterMode, register_flop_formula, sdpa_flop_count
 from machine_info import cpu_model, matmul_gflops, matmul_peaks
 
 from model.config import SceneGraphConfig, TextConfig
@@ -63,6 +63,13 @@ from model.scene_graph import frame_texts
 from model.text import load_encoder
 from model.text.encoder import cpu_runs_in_hardware
 from model.text.parallel import allowed_cores
+
+
+# torch's counter knows the CUDA attention kernels only; BERT's attention on the CPU is this one,
+# whose FLOPs (QK^T and PV) it would leave out: about a tenth of MiniLM's on 256 word pieces.
+@register_flop_formula(torch.ops.aten._scaled_dot_product_flash_attention_for_cpu)
+def _cpu_attention_flops(query_shape, key_shape, value_shape, *args, **kwargs) -> int:
+    return sdpa_flop_count(query_shape, key_shape, value_shape)
 
 
 CLASSES = (
