@@ -143,27 +143,29 @@ def prepare(
         return data
 
     from model.text import embed_texts_cached, load_encoder
+    from model.text.parallel import kept_processes
     from model.text.target_transform import fitted_target_transform
 
     encoder = load_encoder(cfg.text)
     texts = _read_texts(texts_path, cache)
-    for target in needed:
-        z, stats = embed_texts_cached(
-            encoder, texts[target], cache.root / "embeddings", progress=progress, description=target,
-            on_progress=on_progress,
-        )
-        transform, _ = fitted_target_transform(
-            cfg.text.target_transform, z[cache.indices("train")], cache.root / "embeddings" / "transforms",
-            encoder_key=encoder.key, target=target, whiten_epsilon=cfg.text.whiten_epsilon)
-        data.embeddings[target] = transform(z)
-        data.embedding_stats[target] = stats
-        if progress or stats.n_truncated:
-            # Truncation silently changes the target; say it even when asked to be quiet.
-            print(
-                f"{target}: {stats.n_texts} texts ({stats.n_unique} distinct, {stats.n_new} newly embedded); "
-                f"{stats.n_truncated} truncated at {stats.max_tokens} tokens by {encoder.key}",
-                file=sys.stderr,
+    with kept_processes():  # the embedding processes start once for every target
+        for target in needed:
+            z, stats = embed_texts_cached(
+                encoder, texts[target], cache.root / "embeddings", progress=progress, description=target,
+                on_progress=on_progress,
             )
+            transform, _ = fitted_target_transform(
+                cfg.text.target_transform, z[cache.indices("train")], cache.root / "embeddings" / "transforms",
+                encoder_key=encoder.key, target=target, whiten_epsilon=cfg.text.whiten_epsilon)
+            data.embeddings[target] = transform(z)
+            data.embedding_stats[target] = stats
+            if progress or stats.n_truncated:
+                # Truncation silently changes the target; say it even when asked to be quiet.
+                print(
+                    f"{target}: {stats.n_texts} texts ({stats.n_unique} distinct, {stats.n_new} newly embedded); "
+                    f"{stats.n_truncated} truncated at {stats.max_tokens} tokens by {encoder.key}",
+                    file=sys.stderr,
+                )
     return data
 
 

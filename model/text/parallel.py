@@ -1,23 +1,25 @@
 """Embedding in several processes of one thread each, one per core the preparation may use.
 
-A transformer encoder of MiniLM's size does not scale over threads on a small CPU: its
-matrices are small enough that two threads of one process synchronise more than they
-compute (benchmarks/bench_text.py: one thread runs at about 94 % of its matmul peak, two
-at about 61 % of theirs). One process per core, each with one thread and its own copy of
-the model, runs every core near its own peak instead.
+A transformer encoder of MiniLM's size computes little per operation on a small CPU, so the
+threads of one process wait on each other between its many operations; one process per core,
+each with one thread and its own copy of the model (90 MB), keeps every core computing
+(benchmarks/bench_text.py times it against one process's threads).
 
 The batches are the ones a single process would make (TextEncoder.encode), handed out one at
 a time to whichever process is free, so each text meets exactly the same batch and padding
 as before and the vectors differ from one process's only by floating-point summation order.
 
 The processes are spawned, never forked: torch's and the tokenizer's thread pools do not
-survive a fork, and the preparation may itself be a fork of the sweep's fork server.
+survive a fork, and the preparation may itself be a fork of the sweep's fork server. Starting
+one (torch, sentence-transformers and the model) takes about 5 s, so within `kept_processes()`
+(a preparation's targets) they start once and embed every target.
 """
 
 from __future__ import annotations
 
 import os
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -66,6 +68,28 @@ def embedding_processes(n_texts: int, n_batches: int) -> int:
     return max(1, min(wanted, n_batches))
 
 
+# The pools kept open within kept_processes(), by (encoder key, processes); None outside it.
+_kept: dict[tuple[str, int], Any] | None = None
+
+
+@contextmanager
+def kept_processes() -> Iterator[None]:
+    """Within it, the embedding processes of an encoder stay up from one `encode` to the next,
+    so that they start once; they end with it (or at once, on an error). Nested uses share the
+    outermost one's processes."""
+    global _kept
+    if _kept is not None:
+        yield
+        return
+    _kept = {}
+    try:
+        yield
+    finally:
+        pools, _kept = _kept, None
+        for pool in pools.values():
+            pool.shutdown(wait=True, cancel_futures=True)
+
+
 def encode_batches(encoder: "TextEncoder", batches: Sequence[list[str]], processes: int,
                    on_batch: Callable[[int, np.ndarray], None]) -> None:
     """Embed every batch in `processes` spawned processes of one thread each; on_batch(i, vectors)
@@ -74,8 +98,13 @@ def encode_batches(encoder: "TextEncoder", batches: Sequence[list[str]], process
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
     from concurrent.futures.process import BrokenProcessPool
 
-    pool = ProcessPoolExecutor(max_workers=processes, mp_context=multiprocessing.get_context("spawn"),
-                               initializer=_start_worker, initargs=(encoder,))
+    key = (encoder.key, processes)
+    pool = _kept.get(key) if _kept is not None else None
+    if pool is None:
+        pool = ProcessPoolExecutor(max_workers=processes, mp_context=multiprocessing.get_context("spawn"),
+                                   initializer=_start_worker, initargs=(encoder,))
+        if _kept is not None:
+            _kept[key] = pool
     finished = False
     try:
         pending = {pool.submit(_encode, batch): i for i, batch in enumerate(batches)}
@@ -88,9 +117,12 @@ def encode_batches(encoder: "TextEncoder", batches: Sequence[list[str]], process
     except BrokenProcessPool as exc:
         raise RuntimeError(f"{encoder.key}: an embedding process died ({exc})") from exc
     finally:
-        # On an error or a stop the batches not started are dropped; those in flight end with
-        # their process (seconds), which the interpreter waits for at exit.
-        pool.shutdown(wait=finished, cancel_futures=not finished)
+        if _kept is None or not finished:
+            # On an error or a stop the batches not started are dropped; those in flight end
+            # with their process (seconds), which the interpreter waits for at exit.
+            pool.shutdown(wait=finished, cancel_futures=not finished)
+            if _kept is not None:
+                _kept.pop(key, None)
 
 
 _worker: Any = None
