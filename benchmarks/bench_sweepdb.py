@@ -47,7 +47,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))  # the throwaway PostgreSQL server of the tests
 
-from machine_info import MATMUL_N, cpu_model, matmul_gflops  # noqa: E402
+from machine_info import MATMUL_N, cpu_model, matmul_peaks  # noqa: E402
 
 from sweep.db import ResultsDB  # noqa: E402
 from sweep.grid.expand import expand  # noqa: E402
@@ -364,9 +364,11 @@ def main() -> None:
             raise SystemExit(f"--compare-with: {other} is not a checkout of sgsweep (no sweep/cli.py)")
         codes["other"] = other
 
+    peaks = matmul_peaks()
     print(f"machine: {cpu_model()}, nproc={os.cpu_count()}, python {platform.python_version()}, "
           f"load average {' '.join(f'{x:.2f}' for x in os.getloadavg())}; "
-          f"fp32 matmul peak {matmul_gflops():.1f} GFLOP/s ({MATMUL_N}x{MATMUL_N}, one process)")
+          f"fp32 matmul peak {peaks['best']:.1f} GFLOP/s ({MATMUL_N}x{MATMUL_N}, one process; torch.mm "
+          f"{peaks['blas']:.1f}, oneDNN {peaks.get('onednn', float('nan')):.1f})")
     if len(codes) > 1:
         print(f"this: {ROOT}; other: {codes['other']}")
     for code in codes.values():
