@@ -5,6 +5,7 @@ from __future__ import annotations
 import importlib.util
 import os
 import sys
+import time
 import types
 
 import numpy as np
@@ -49,7 +50,7 @@ def test_processes_give_the_vectors_of_one_process_in_input_order(minilm):
     assert counts[0] == 0 and counts[-1] == 30 and counts == sorted(counts) and len(counts) == 9
 
 
-def test_kept_processes_start_once_for_several_encodes(minilm):
+def test_kept_processes_start_once_and_end_with_the_block_or_a_failure(minilm):
     from model.text import parallel
 
     first, second = _texts(24), _texts(40)[24:]
@@ -59,24 +60,25 @@ def test_kept_processes_start_once_for_several_encodes(minilm):
         pids = set(pool._processes)
         b = minilm.encode(second, processes=2)
         assert list(parallel._kept.values()) == [pool] and set(pool._processes) == pids and len(pids) == 2
+        with pytest.raises(ValueError, match="NoneType"):  # the batch fails in its process
+            parallel.encode_batches(minilm, [["a car"], [None]], 2, lambda i, v: None)
+        assert parallel._kept == {}  # a failure ends the kept processes at once
     assert parallel._kept is None
-    for pid in pids:  # they ended with the block
-        with pytest.raises(ProcessLookupError):
-            os.kill(pid, 0)
+    # After a failure the processes are told to end, not waited for: they go within seconds.
+    deadline = time.monotonic() + 30
+    while any(_alive(pid) for pid in pids):
+        assert time.monotonic() < deadline, f"embedding processes {pids} still alive"
+        time.sleep(0.1)
     assert float((a * minilm.encode(first, processes=1)).sum(1).min()) > 1 - 1e-5
     assert float((b * minilm.encode(second, processes=1)).sum(1).min()) > 1 - 1e-5
 
 
-def test_a_failed_encode_in_kept_processes_ends_its_processes(minilm):
-    from model.text import parallel
-
-    with parallel.kept_processes():
-        minilm.encode(_texts(12), processes=2)
-        (pool,) = parallel._kept.values()
-        with pytest.raises(ValueError, match="NoneType"):  # the batch fails in its process
-            parallel.encode_batches(minilm, [["a car"], [None]], 2, lambda i, v: None)
-        assert parallel._kept == {} and pool._shutdown_thread
-    assert parallel._kept is None
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    return True
 
 
 def test_how_many_processes(monkeypatch):
