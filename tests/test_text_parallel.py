@@ -56,10 +56,10 @@ def test_kept_processes_start_once_and_end_with_the_block_or_a_failure(minilm):
     first, second = _texts(24), _texts(40)[24:]
     with parallel.kept_processes():
         a = minilm.encode(first, processes=2)
-        (pool,) = parallel._kept.values()
+        ((_, pool),) = parallel._kept.values()
         pids = set(pool._processes)
         b = minilm.encode(second, processes=2)
-        assert list(parallel._kept.values()) == [pool] and set(pool._processes) == pids and len(pids) == 2
+        assert [p for _, p in parallel._kept.values()] == [pool] and set(pool._processes) == pids and len(pids) == 2
         with pytest.raises(ValueError, match="NoneType"):  # the batch fails in its process
             parallel.encode_batches(minilm, [["a car"], [None]], 2, lambda i, v: None)
         assert parallel._kept == {}  # a failure ends the kept processes at once

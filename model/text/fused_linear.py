@@ -10,11 +10,11 @@ oneDNN's AVX-512 kernels. oneDNN, which torch ships beside MKL, chooses by the i
 CPU reports (https://uxlfoundation.github.io/oneDNN/dev_guide_cpu_dispatcher_control.html).
 
 `torch.ops.mkldnn._linear_pointwise` is the oneDNN op into which torch's own compiler
-(inductor, with frozen weights) fuses a linear layer and its activation on the CPU. Through it, the bias is added in the product's
-epilogue instead of being copied into the output first, and BERT's exact GELU is applied there
-too, instead of one more pass over the intermediate activations: on MiniLM's texts of ~300
-word pieces one thread embeds 1.9x as many texts per second, with vectors within 2e-7 cosine
-of MKL's (summation order only).
+(inductor, with frozen weights) fuses a linear layer and its activation on the CPU. Through
+it, the bias is added in the product's epilogue instead of being copied into the output
+first, and BERT's exact GELU is applied there too, instead of one more pass over the
+intermediate activations: on MiniLM's texts of ~300 word pieces one thread embeds 1.9x as
+many texts per second, with vectors within 2e-7 cosine of MKL's (summation order only).
 
 The op has no backward formula, which a frozen encoder never needs.
 """

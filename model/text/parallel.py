@@ -68,8 +68,9 @@ def embedding_processes(n_texts: int, n_batches: int) -> int:
     return max(1, min(wanted, n_batches))
 
 
-# The pools kept open within kept_processes(), by (encoder key, processes); None outside it.
-_kept: dict[tuple[str, int], Any] | None = None
+# The pools kept open within kept_processes(), by (id of the encoder, processes), each beside
+# its encoder (which started it, and whose id must not be reused meanwhile); None outside it.
+_kept: dict[tuple[int, int], tuple["TextEncoder", Any]] | None = None
 
 
 @contextmanager
@@ -86,7 +87,7 @@ def kept_processes() -> Iterator[None]:
         yield
     finally:
         pools, _kept = _kept, None
-        for pool in pools.values():
+        for _encoder, pool in pools.values():
             pool.shutdown(wait=True, cancel_futures=True)
 
 
@@ -98,13 +99,14 @@ def encode_batches(encoder: "TextEncoder", batches: Sequence[list[str]], process
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
     from concurrent.futures.process import BrokenProcessPool
 
-    key = (encoder.key, processes)
-    pool = _kept.get(key) if _kept is not None else None
+    # The same encoder object: its processes were started with its state (model, dtype, layers).
+    key = (id(encoder), processes)
+    pool = _kept[key][1] if _kept is not None and key in _kept else None
     if pool is None:
         pool = ProcessPoolExecutor(max_workers=processes, mp_context=multiprocessing.get_context("spawn"),
                                    initializer=_start_worker, initargs=(encoder,))
         if _kept is not None:
-            _kept[key] = pool
+            _kept[key] = (encoder, pool)
     finished = False
     try:
         pending = {pool.submit(_encode, batch): i for i, batch in enumerate(batches)}
