@@ -10,6 +10,7 @@ import torch
 
 from model.config import TextConfig
 from model.text import load_encoder
+from model.text.encoder import cpu_runs_in_hardware
 from model.text.fused_linear import OneDNNLinear, available, fuse_bert_linears
 
 ON_X86 = platform.machine().lower() in ("x86_64", "amd64")
@@ -92,15 +93,7 @@ def test_minilm_float32_vectors_and_key_are_mkls_within_rounding():
     assert np.abs(a - b).max() < 1e-4
 
 
+@pytest.mark.skipif(not cpu_runs_in_hardware("bfloat16"), reason="this CPU runs no bfloat16 in hardware")
 def test_reduced_precision_keeps_its_own_path():
     # bfloat16's products already run on oneDNN; fusing them would change its vectors.
-    encoder = load_encoder(TextConfig(dtype="bfloat16"), device="cpu") if _has_bf16() else None
-    if encoder is None:
-        pytest.skip("this CPU runs no bfloat16 in hardware")
-    assert encoder.fused_linears is False
-
-
-def _has_bf16() -> bool:
-    from model.text.encoder import cpu_runs_in_hardware
-
-    return cpu_runs_in_hardware("bfloat16")
+    assert load_encoder(TextConfig(dtype="bfloat16"), device="cpu").fused_linears is False

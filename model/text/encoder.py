@@ -204,14 +204,13 @@ class MiniLMEncoder(TextEncoder):
             model.max_seq_length = self.max_tokens
             model.to(getattr(torch, self.dtype))
             model.eval()
-            if self.fused_linears is None:
-                from model.text.fused_linear import available
+            if self.fused_linears is not False:
+                from model.text.fused_linear import available, fuse_bert_linears
 
-                self.fused_linears = available()
-            if self.fused_linears:
-                from model.text.fused_linear import fuse_bert_linears
-
-                fuse_bert_linears(model)
+                if self.fused_linears is None:
+                    self.fused_linears = available()
+                if self.fused_linears:
+                    fuse_bert_linears(model)
             self._model = model
         return self._model
 
